@@ -1,0 +1,3 @@
+from qgf_cli.main import main
+
+main()

@@ -1,0 +1,98 @@
+"""The `qgf` typer app: registers one small module per command and turns known errors into one line.
+
+Command modules import only typer/rich at module level; torch, lerobot and mujoco are imported inside
+the command functions, so `qgf --help` and `qgf --version` stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+
+import typer
+
+from qgf_core import __version__
+
+app = typer.Typer(
+    name="qgf",
+    help="Guided Action Flow: make a frozen SmolVLA policy better with an offline IQL critic, without fine-tuning it.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+
+# (command name, module under qgf_cli.commands, kind): "command" modules expose `command`,
+# "group" modules expose `app` (a typer sub-app). Order is the lifecycle order shown in --help.
+COMMANDS: list[tuple[str, str, str]] = [
+    ("record", "record", "command"),
+    ("label", "label", "command"),
+    ("align", "align", "command"),
+    ("extract", "extract", "command"),
+    ("train", "train", "command"),
+    ("serve", "serve", "command"),
+    ("report", "report", "command"),
+    ("demo", "demo", "command"),
+    ("doctor", "doctor", "command"),
+    ("sim", "sim", "group"),
+]
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"qgf {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
+) -> None:
+    """Guided Action Flow for a frozen lerobot SmolVLA.
+
+    The lifecycle: record -> label -> align -> extract -> train -> serve / record --critic -> report.
+    `qgf demo` runs all of it on the built-in simulator.
+    """
+
+
+def _register() -> None:
+    for name, module, kind in COMMANDS:
+        modname = f"qgf_cli.commands.{module}"
+        if importlib.util.find_spec(modname) is None:  # not written yet
+            continue
+        mod = importlib.import_module(modname)
+        if kind == "group":
+            app.add_typer(mod.app, name=name)
+        else:
+            app.command(name)(mod.command)
+
+
+_register()
+
+
+def main() -> None:
+    """Console entry point: known errors become one red sentence and exit code 2."""
+    debug = "--debug" in sys.argv
+    try:
+        app()
+    except KeyboardInterrupt:
+        from rich.console import Console
+
+        Console(stderr=True).print("[yellow]Interrupted; finished work was kept.[/yellow]")
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 - the one place that turns errors into messages
+        from qgf_cli.errors import friendly_message
+
+        message = friendly_message(exc)
+        if message is None or debug:
+            raise
+        from rich.console import Console
+
+        Console(stderr=True).print(f"[bold red]Error:[/bold red] {message}", highlight=False, markup=True)
+        sys.exit(getattr(exc, "exit_code", 2))
+
+
+if __name__ == "__main__":
+    main()

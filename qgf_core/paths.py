@@ -1,0 +1,68 @@
+"""Where things live under the data directory (`./data` by default, `QGF_DATA_DIR` or `--data-dir`).
+
+    data/raw/<name>/        one LeRobotDataset per recording session (+ qgf_session.json, qgf_labels.json)
+    data/chunks.h5          aligned chunks, frames and visual tokens
+    data/critics/<name>/    deployable critics (model.safetensors + config.json + curves)
+    data/runs/<name>/       resumable training state (value model, optimizer); not deployed
+    data/serve/             per-chunk serving logs (JSONL)
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from qgf_core.errors import QGFError
+
+DATA_DIR_ENV = "QGF_DATA_DIR"
+
+
+def data_dir(override: str | os.PathLike | None = None) -> Path:
+    """The data directory: explicit override, else $QGF_DATA_DIR, else ./data."""
+    if override is not None:
+        return Path(override)
+    return Path(os.environ.get(DATA_DIR_ENV, "data"))
+
+
+def raw_dir(root: str | os.PathLike | None = None) -> Path:
+    return data_dir(root) / "raw"
+
+
+def chunks_path(root: str | os.PathLike | None = None) -> Path:
+    return data_dir(root) / "chunks.h5"
+
+
+def critics_dir(root: str | os.PathLike | None = None) -> Path:
+    return data_dir(root) / "critics"
+
+
+def runs_dir(root: str | os.PathLike | None = None) -> Path:
+    return data_dir(root) / "runs"
+
+
+def serve_dir(root: str | os.PathLike | None = None) -> Path:
+    return data_dir(root) / "serve"
+
+
+def newest_critic(root: str | os.PathLike | None = None) -> Path:
+    """The most recently written critic under data/critics/ (by its config.json mtime)."""
+    base = critics_dir(root)
+    found = sorted(
+        (p for p in base.glob("*/config.json") if (p.parent / "model.safetensors").exists()),
+        key=lambda p: p.stat().st_mtime,
+    )
+    if not found:
+        raise QGFError(f"No critic found under {base}/; train one with `qgf train` or pass --critic PATH.")
+    return found[-1].parent
+
+
+def resolve_critic(spec: str | None, root: str | os.PathLike | None = None) -> Path | None:
+    """`None` -> None; `latest` -> newest critic; anything else -> that directory (must exist)."""
+    if spec is None:
+        return None
+    if spec == "latest":
+        return newest_critic(root)
+    path = Path(spec)
+    if not (path / "config.json").exists():
+        raise QGFError(f"Critic directory {path} has no config.json; pass a directory written by `qgf train`.")
+    return path
