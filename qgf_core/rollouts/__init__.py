@@ -1,0 +1,1 @@
+"""Recording sessions: LeRobotDatasets of rollouts, their session metadata and outcome labels."""
