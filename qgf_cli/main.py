@@ -64,6 +64,10 @@ def _register() -> None:
             continue
         mod = importlib.import_module(modname)
         if kind == "group":
+            if name == "sim":  # the base-policy trainer lives with its own module but reads as `qgf sim train-base`
+                from qgf_cli.commands import base_policy
+
+                mod.app.command("train-base")(base_policy.command)
             app.add_typer(mod.app, name=name)
         else:
             app.command(name)(mod.command)

@@ -1,0 +1,1 @@
+"""One module per `qgf` command; each exposes `command` (or `app` for a group)."""
