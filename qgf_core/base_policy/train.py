@@ -56,7 +56,7 @@ def train_base_policy(demos_dir: Path, out_dir: Path, model_cfg: ModelConfig, cf
         image_size=model_cfg.image_size, patch_size=model_cfg.patch_size,
         text_hidden=model_cfg.text_hidden, text_layers=model_cfg.text_layers,
         vision_hidden=model_cfg.vision_hidden, vision_layers=model_cfg.vision_layers,
-        dataset_stats=stats, seed=cfg.seed, trainable=True,
+        dataset_stats=stats, seed=cfg.seed,
     )
     params = [p for p in policy.parameters() if p.requires_grad]
     n_params = sum(p.numel() for p in policy.parameters())
