@@ -1,0 +1,63 @@
+"""`qgf report`: tally labelled evaluation episodes by condition (rates, Wilson intervals, Fisher tests)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from qgf_cli.options import DataDirOpt
+
+
+def command(
+    datasets: Annotated[
+        Optional[list[str]],
+        typer.Argument(help="Dataset directories or names under data/raw/ (default: every dataset there with a qgf_session.json).", show_default=False),
+    ] = None,
+    baseline: Annotated[str, typer.Option("--baseline", help="Reference condition every other condition is compared with.")] = "baseline",
+    fmt: Annotated[str, typer.Option("--format", help="Output: table, markdown, csv, json or latex.")] = "table",
+    plot: Annotated[
+        Optional[str],
+        typer.Option("--plot", help="Also write a PNG: success rate per condition with its 95% interval, timeouts beside it.", show_default=False),
+    ] = None,
+    episodes: Annotated[
+        Optional[str],
+        typer.Option(
+            "--episodes",
+            help="Only these episode indices, each dataset's own (0-based): 118-157, 0-9,12, or per dataset NAME:77-116;NAME2:0-39.",
+            show_default=False,
+        ),
+    ] = None,
+    data_dir: DataDirOpt = None,
+) -> None:
+    """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, and Fisher's exact test against the baseline.
+
+    Unlabelled episodes are counted and named, never dropped; a condition with no episodes still gets a row.
+
+    Example: [bold]qgf report --episodes 118-157 --plot report.png[/bold]
+    Example: [bold]qgf report data/raw/base data/raw/qgf --baseline baseline --format latex > table.tex[/bold]
+    """
+    from qgf_core.report import FORMATS, collect_report, render
+    from qgf_core.errors import QGFError
+
+    if fmt not in FORMATS:
+        raise QGFError(f"Unknown --format {fmt!r}; use one of: {', '.join(FORMATS)}.")
+    report = collect_report(datasets or None, data_dir=data_dir, baseline=baseline, episodes=episodes)
+    if fmt == "table":
+        from rich.console import Console
+
+        from qgf_core.report.format import table_renderables
+
+        import sys
+
+        # A pipe gets 80 columns from rich by default, too narrow for ten columns.
+        console = Console(width=None if sys.stdout.isatty() else 160)
+        for renderable in table_renderables(report):
+            console.print(renderable)
+    else:
+        typer.echo(render(report, fmt), nl=False)
+    if plot:
+        from qgf_core.report.plot import plot_report
+
+        written = plot_report(report, plot)
+        typer.echo(f"Wrote {written}", err=True)

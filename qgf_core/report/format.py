@@ -1,0 +1,219 @@
+"""One report, five renderings (table, markdown, csv, json, latex) built from the same rows.
+
+Every format goes through `report_rows`, so the numbers in the terminal table, the JSON and the
+LaTeX agree by construction; the tests check that too.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+
+from qgf_core.errors import QGFError
+from qgf_core.report.tally import EpisodeRef, Report
+
+FORMATS = ("table", "markdown", "csv", "json", "latex")
+
+COLUMNS = [  # (row key, header); the notes under each table spell out what the short headers mean
+    ("condition", "Condition"),
+    ("success", "Success (rate)"),
+    ("ci", "95% CI (Wilson)"),
+    ("timeouts", "Timeouts"),
+    ("failures", "Failures"),
+    ("duration", "Mean duration (s)"),
+    ("unlabelled", "Unlabelled"),
+    ("difference", "Diff. vs baseline"),
+    ("p_one", "p one-sided"),
+    ("p_two", "p two-sided"),
+]
+
+
+def _num(x: float) -> float | None:
+    """JSON has no NaN: undefined numbers (no episodes) become null."""
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+
+
+def _pct(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{100 * x:.1f}%"
+
+
+def _p(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:.3g}"
+
+
+def compact_episodes(refs: list[EpisodeRef]) -> str:
+    """[a#3, a#4, a#5, b#9] -> "a: 3-5; b: 9" (the unlabelled episodes, named compactly)."""
+    by_ds: dict[str, list[int]] = {}
+    for r in refs:
+        by_ds.setdefault(r.dataset, []).append(r.episode_index)
+    parts = []
+    for ds, idx in by_ds.items():
+        idx = sorted(idx)
+        runs, start = [], idx[0]
+        for a, b in zip(idx, idx[1:] + [None]):
+            if b != a + 1:
+                runs.append(str(start) if start == a else f"{start}-{a}")
+                start = b
+        parts.append(f"{ds}: {','.join(runs)}")
+    return "; ".join(parts)
+
+
+def report_rows(report: Report) -> list[dict]:
+    """One dict per condition with the raw numbers and their printed form (key `text`)."""
+    comparisons = {c.condition: c for c in report.comparisons}
+    rows = []
+    for t in report.conditions:
+        lo, hi = t.interval
+        comp = comparisons.get(t.condition)
+        diff = comp.difference if comp else math.nan
+        p_one = comp.p_one_sided if comp else math.nan
+        p_two = comp.p_two_sided if comp else math.nan
+        is_baseline = t.condition == report.baseline
+        raw = {
+            "condition": t.condition,
+            "datasets": t.datasets,
+            "episodes": t.episodes,
+            "successes": t.successes,
+            "failures": t.failures,
+            "timeouts": t.timeouts,
+            "success_rate": _num(t.rate),
+            "ci_low": _num(lo),
+            "ci_high": _num(hi),
+            "mean_duration_s": _num(t.mean_duration_s),
+            "episodes_with_duration": len(t.durations),
+            "unlabelled": len(t.unlabelled),
+            "unlabelled_episodes": [str(r) for r in t.unlabelled],
+            "is_baseline": is_baseline,
+            "difference": _num(diff),
+            "odds_ratio": _num(comp.odds_ratio) if comp else None,
+            "p_one_sided": _num(p_one),
+            "p_two_sided": _num(p_two),
+        }
+        text = {
+            "condition": t.condition + (" (ref)" if is_baseline else ""),
+            "success": f"{t.successes}/{t.episodes} ({_pct(t.rate)})",
+            "ci": "n/a" if math.isnan(lo) else f"[{_pct(lo)}, {_pct(hi)}]",
+            "timeouts": f"{t.timeouts}/{t.episodes}",
+            "failures": f"{t.failures}/{t.episodes}",
+            "duration": "n/a" if math.isnan(t.mean_duration_s) else f"{t.mean_duration_s:.1f}",
+            "unlabelled": str(len(t.unlabelled)),
+            "difference": "" if is_baseline else ("n/a" if math.isnan(diff) else f"{100 * diff:+.1f} pp"),
+            "p_one": "" if is_baseline else _p(p_one),
+            "p_two": "" if is_baseline else _p(p_two),
+        }
+        rows.append({**raw, "text": text})
+    return rows
+
+
+def report_notes(report: Report) -> list[str]:
+    """The lines under every table: the test's direction, the window, unlabelled and skipped data."""
+    notes = [
+        f"Fisher's exact test against {report.baseline!r}: two-sided, and one-sided with H1: {report.one_sided_alternative}. "
+        "Success (rate) = successes/labelled episodes; timeouts are a subset of failures; mean duration over labelled episodes.",
+    ]
+    if report.episode_filter:
+        notes.append(f"Episodes restricted to {report.episode_filter} (each dataset's own indices); {report.excluded_by_filter} outside it not counted.")
+    for t in report.conditions:
+        if t.unlabelled:
+            notes.append(f"Unlabelled in {t.condition!r} ({len(t.unlabelled)}): {compact_episodes(t.unlabelled)}.")
+    notes += report.notes
+    notes += [f"Skipped {s}." for s in report.skipped]
+    return notes
+
+
+def to_json(report: Report) -> str:
+    rows = report_rows(report)
+    payload = {
+        "format": "qgf-report",
+        "version": 1,
+        "baseline": report.baseline,
+        "one_sided_alternative": report.one_sided_alternative,
+        "confidence": 0.95,
+        "interval_method": "wilson",
+        "episode_filter": report.episode_filter,
+        "excluded_by_filter": report.excluded_by_filter,
+        "datasets": report.datasets,
+        "conditions": [{k: v for k, v in r.items() if k != "text"} for r in rows],
+        "unlabelled_episodes": [str(r) for r in report.unlabelled],
+        "skipped": report.skipped,
+        "notes": report_notes(report),
+    }
+    return json.dumps(payload, indent=2, allow_nan=False)
+
+
+def to_csv(report: Report) -> str:
+    rows = report_rows(report)
+    fields = ["condition", "episodes", "successes", "success_rate", "ci_low", "ci_high", "timeouts", "failures",
+              "mean_duration_s", "unlabelled", "difference", "p_one_sided", "p_two_sided", "datasets", "unlabelled_episodes"]
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=fields, lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (" ".join(r[k]) if isinstance(r[k], list) else "" if r[k] is None else r[k]) for k in fields})
+    return out.getvalue()
+
+
+def to_markdown(report: Report) -> str:
+    rows = report_rows(report)
+    lines = ["| " + " | ".join(h for _, h in COLUMNS) + " |", "|" + "|".join("---" for _ in COLUMNS) + "|"]
+    lines += ["| " + " | ".join(r["text"][k] for k, _ in COLUMNS) + " |" for r in rows]
+    lines.append("")
+    lines += [f"- {n}" for n in report_notes(report)]
+    return "\n".join(lines) + "\n"
+
+
+_TEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "#": r"\#", "_": r"\_", "$": r"\$", "{": r"\{", "}": r"\}"}
+
+
+def _tex(s: str) -> str:
+    """Escape LaTeX specials in one pass (so the braces of \\textbackslash{} are not escaped again)."""
+    return "".join(_TEX_ESCAPES.get(ch, ch) for ch in s)
+
+
+def to_latex(report: Report) -> str:
+    rows = report_rows(report)
+    lines = [
+        r"\begin{table}[t]",
+        r"\caption{Successes/episodes (success rate) per condition, 95\% Wilson intervals; Fisher's exact test against "
+        + _tex(report.baseline) + r" (one-sided: " + _tex(report.one_sided_alternative) + r"). Timeouts are a subset of failures.}",
+        r"\centering",
+        r"\begin{tabular}{l" + "c" * (len(COLUMNS) - 1) + "}",
+        r"\toprule",
+        " & ".join(_tex(h) for _, h in COLUMNS) + r" \\",
+        r"\midrule",
+    ]
+    lines += [" & ".join(_tex(r["text"][k]) for k, _ in COLUMNS) + r" \\" for r in rows]
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+    lines += [f"% {n}" for n in report_notes(report)]
+    return "\n".join(lines) + "\n"
+
+
+def table_renderables(report: Report) -> list:
+    """Rich renderables for the terminal: the table, then the notes."""
+    from rich.table import Table
+    from rich.text import Text
+
+    table = Table(title="Evaluation episodes by condition", title_justify="left")
+    for key, header in COLUMNS:
+        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key != "condition")
+    for r in report_rows(report):
+        table.add_row(*(r["text"][k] for k, _ in COLUMNS), style="bold" if r["is_baseline"] else None)
+    return [table, *(Text(n, style="yellow" if n.startswith(("Unlabelled", "No ", "Condition")) else "dim") for n in report_notes(report))]
+
+
+def to_table(report: Report, width: int = 200) -> str:
+    from rich.console import Console
+
+    console = Console(file=io.StringIO(), width=width, color_system=None, highlight=False)
+    for r in table_renderables(report):
+        console.print(r)
+    return console.file.getvalue()
+
+
+def render(report: Report, fmt: str) -> str:
+    renderers = {"table": to_table, "markdown": to_markdown, "csv": to_csv, "json": to_json, "latex": to_latex}
+    if fmt not in renderers:
+        raise QGFError(f"Unknown report format {fmt!r}; use one of: {', '.join(FORMATS)}.")
+    return renderers[fmt](report)
