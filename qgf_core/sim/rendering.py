@@ -1,0 +1,75 @@
+"""Headless rendering backend: pick MUJOCO_GL before mujoco is imported, and check that it works.
+
+MuJoCo chooses its OpenGL platform once, when `mujoco` is first imported, from `MUJOCO_GL`; unset, it
+cannot render without a display. So every module of qgf_core.sim that imports mujoco calls
+`select_backend()` first. EGL (through Mesa's llvmpipe on a CPU machine, the GPU driver elsewhere) is
+preferred; OSMesa is the fallback. A backend is probed in a short subprocess because a failed GL
+platform cannot be swapped out inside the process that imported it; the choice is written to
+`MUJOCO_GL`, so worker processes inherit it without probing again.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+BACKENDS = ("egl", "osmesa")
+_PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
+
+
+def _probe(backend: str, timeout_s: float = 30.0) -> tuple[bool, str]:
+    env = dict(os.environ, MUJOCO_GL=backend)
+    env.pop("PYOPENGL_PLATFORM", None)  # mujoco sets it to match MUJOCO_GL
+    try:
+        proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return False, str(exc)
+    lines = (proc.stderr or "").strip().splitlines()
+    return proc.returncode == 0, (lines[-1] if lines else "")
+
+
+def select_backend() -> str:
+    """The MUJOCO_GL backend this process uses; chooses and sets it if mujoco is not imported yet."""
+    chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if chosen or "mujoco" in sys.modules:
+        return chosen or "default"
+    for backend in BACKENDS:
+        ok, _ = _probe(backend)
+        if ok:
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+    # Nothing works: keep EGL so that the error a user sees names the preferred backend.
+    os.environ["MUJOCO_GL"] = "egl"
+    return "egl"
+
+
+def check_rendering(size: int = 64) -> dict:
+    """Render both cameras of the scene once: {"ok", "backend", "detail"} for `qgf doctor`."""
+    backend = select_backend()
+    try:
+        import numpy as np
+
+        from qgf_core.sim.configuration_sim import SimConfig
+        from qgf_core.sim.env import BottleToBoxEnv
+
+        env = BottleToBoxEnv(SimConfig(image_size=size))
+        try:
+            obs, _ = env.reset(seed=0)
+            start = time.perf_counter()
+            frames = 20
+            for _ in range(frames // 2):
+                env.render_cameras()
+            ms = (time.perf_counter() - start) / frames * 1000
+        finally:
+            env.close()
+        images = obs["pixels"]
+        blank = [name for name, img in images.items() if int(np.ptp(img)) == 0]
+        if blank:
+            return {"ok": False, "backend": backend, "detail": f"camera(s) {blank} rendered a blank image"}
+        return {"ok": True, "backend": backend, "detail": f"{len(images)} cameras at {size}x{size}, {ms:.1f} ms/frame"}
+    except Exception as exc:  # noqa: BLE001 - doctor reports any failure as one line
+        others = [b for b in BACKENDS if b != backend]
+        hint = f"; MUJOCO_GL={others[0]} may work" if others and _probe(others[0])[0] else ""
+        return {"ok": False, "backend": backend, "detail": f"{type(exc).__name__}: {exc}{hint}"}
