@@ -1,0 +1,384 @@
+"""`qgf align`: recorded LeRobotDatasets -> one HDF5 chunk store of (s, a, r, d, s') chunk examples.
+
+Read top to bottom:
+  1. find the datasets and plan every episode from metadata only (labels, chunk points, split), so a
+     missing label or a foreign policy is reported before any image is decoded;
+  2. for each episode, read only the frames where a chunk was produced, normalize state and chunk
+     with the *policy's* statistics, apply the paper's reward rule, and append to the store;
+  3. rename the finished file into place and summarize it as the paper's Table I.
+
+Reward rule (paper, docs/architecture.md): a chunk produced at frame f covers f..f+chunk_size-1; if
+the episode's last frame lies inside, it is terminal with reward 1 iff the episode succeeded; else
+reward 0 and the next observation is the next frame where a chunk was produced. The last chunk of
+an episode is terminal even when its window ends earlier, because no later decision exists.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qgf_core.chunks.schema import TRAIN, VAL
+from qgf_core.errors import QGFError
+
+CHUNK_SIZE = 50  # SmolVLA's chunk length; also the horizon of the reward rule
+IMAGE_PREFIX = "observation.images."
+SOURCE_SAMPLER = "sampler"
+SOURCE_REBUILT = "rebuilt-from-actions"
+
+
+@dataclass
+class EpisodePlan:
+    """One episode to align: where it is, its outcome, split and chunk points (frame indices)."""
+
+    dataset: Path  # dataset directory
+    episode_index: int  # episode inside the dataset
+    outcome: str  # success | failure | timeout
+    length: int  # frames in the episode
+    chunk_frames: np.ndarray  # frame indices (inside the episode) where a chunk was produced
+    chunk_source: str  # SOURCE_SAMPLER or SOURCE_REBUILT
+    split: int = TRAIN  # TRAIN or VAL, set by split_episodes
+
+
+@dataclass
+class AlignSummary:
+    """What `align` wrote: Table I of the file plus throughput figures."""
+
+    out: Path  # the chunk store written
+    table: Any  # StoreSummary of the finished file (qgf_core.chunks.store)
+    skipped_unlabelled: list[str] = field(default_factory=list)  # "<dataset> episode <i>" left out (--skip-unlabelled)
+    forced_terminal: int = 0  # chunks made terminal only because no later chunk exists in their episode
+    frames: int = 0  # observation frames stored
+    seconds: float = 0.0  # wall time of the whole alignment
+    frames_per_s: float = 0.0  # stored frames per second of wall time
+
+
+# --- 1. datasets and plans ----------------------------------------------------------------------
+def is_dataset_dir(path: Path) -> bool:
+    return (Path(path) / "meta" / "info.json").is_file()
+
+
+def find_datasets(paths: list[Path]) -> list[Path]:
+    """Each path is a LeRobotDataset directory or a folder of them (one level down), sorted by name."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise QGFError(f"{p} does not exist; pass a dataset directory written by `qgf record` or a folder of them.")
+        if is_dataset_dir(p):
+            found.append(p)
+            continue
+        inner = sorted(d for d in p.iterdir() if d.is_dir() and is_dataset_dir(d))
+        if not inner:
+            raise QGFError(f"{p} is neither a LeRobotDataset (no meta/info.json) nor a folder of them; pass a dataset directory.")
+        found.extend(inner)
+    names = [d.name for d in found]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise QGFError(f"Two datasets are named {dupes[0]!r}; episodes are keyed by dataset name, so rename one directory.")
+    return found
+
+
+def open_dataset(path: Path):
+    """LeRobotDataset read from disk only (never the hub), decoding videos with PyAV as uint8."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if not is_dataset_dir(path):
+        raise QGFError(f"{path} is not a LeRobotDataset (no meta/info.json); pass a directory written by `qgf record` or `lerobot-record`.")
+    try:
+        return LeRobotDataset(repo_id=f"local/{path.name}", root=path, return_uint8=True, video_backend="pyav")
+    except (OSError, ValueError, KeyError) as exc:
+        raise QGFError(f"Could not read the LeRobotDataset in {path} ({exc.__class__.__name__}: {str(exc).splitlines()[0]}).") from None
+
+
+def dataset_cameras(ds) -> list[str]:
+    keys = [k for k in ds.meta.camera_keys if k.startswith(IMAGE_PREFIX)]
+    if not keys:
+        raise QGFError(f"{ds.root} has no camera features ({IMAGE_PREFIX}<name>); the critic needs images.")
+    return [k[len(IMAGE_PREFIX):] for k in keys]
+
+
+def has_sampler_chunks(ds) -> bool:
+    return "chunk.actions" in ds.meta.features and "chunk.produced" in ds.meta.features
+
+
+def plan_dataset(ds, *, labels: dict, replan_every: int, skip_unlabelled: bool, skipped: list[str]) -> list[EpisodePlan]:
+    """Plan the episodes of one dataset from metadata and two small columns (no images)."""
+    root = Path(ds.root)
+    for key in ("observation.state", "action"):
+        if key not in ds.meta.features:
+            raise QGFError(f"{root} has no {key!r} feature; it was not recorded with the qgf feature layout.")
+    sampler = has_sampler_chunks(ds)
+    produced_col = np.asarray(ds.hf_dataset.with_format("numpy")["chunk.produced"]).reshape(-1) if sampler else None
+    unlabelled = []
+    plans = []
+    for ep in range(ds.meta.total_episodes):
+        meta = ds.meta.episodes[ep]
+        label = labels.get(ep)
+        if label is None:
+            unlabelled.append(ep)
+            continue
+        start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+        length = stop - start
+        if sampler:
+            chunk_frames = np.flatnonzero(produced_col[start:stop] > 0.5)
+        else:
+            chunk_frames = np.arange(0, length, replan_every)
+        plans.append(EpisodePlan(root, ep, label.outcome, length, chunk_frames, SOURCE_SAMPLER if sampler else SOURCE_REBUILT))
+    if unlabelled:
+        listed = ", ".join(map(str, unlabelled[:10])) + (" ..." if len(unlabelled) > 10 else "")
+        if not skip_unlabelled:
+            raise QGFError(
+                f"{root}: episode(s) {listed} have no outcome label; label them with `qgf label {root}` or pass --skip-unlabelled."
+            )
+        skipped.extend(f"{root.name} episode {ep}" for ep in unlabelled)
+    return plans
+
+
+def split_episodes(plans: list[EpisodePlan], val_episodes: int | None, seed: int) -> None:
+    """Episode-level split, reproducible from `seed`, stratified by success so validation sees both outcomes.
+
+    Default: 10% of the episodes (at least 1) go to validation. Sets `plan.split` in place.
+    """
+    n = len(plans)
+    n_val = max(1, round(0.1 * n)) if val_episodes is None else int(val_episodes)
+    if n_val < 0 or (n_val >= n and n > 0):
+        raise QGFError(
+            f"--val-episodes {n_val} leaves no training episodes out of {n}; pass a number from 0 to {max(n - 1, 0)}."
+        )
+    # A fixed order (dataset name, episode index) first, so the split depends only on the seed and the data.
+    order = sorted(range(n), key=lambda i: (plans[i].dataset.name, plans[i].episode_index))
+    success = [i for i in order if plans[i].outcome == "success"]
+    other = [i for i in order if plans[i].outcome != "success"]
+    rng = np.random.default_rng(seed)
+    n_val_success = int(round(n_val * len(success) / n)) if n else 0
+    n_val_success = min(n_val_success, len(success), n_val)
+    n_val_other = min(n_val - n_val_success, len(other))
+    n_val_success = n_val - n_val_other  # when one group is too small, the other makes up the rest
+    chosen = set(rng.permutation(success)[:n_val_success].tolist()) | set(rng.permutation(other)[:n_val_other].tolist())
+    for i, plan in enumerate(plans):
+        plan.split = VAL if i in chosen else TRAIN
+
+
+# --- 2. the reward rule and the chunks of one episode ------------------------------------------
+def chunk_transitions(chunk_frames: np.ndarray, length: int, success: bool, chunk_size: int = CHUNK_SIZE):
+    """Reward, terminal flag and next chunk (local index, -1 when terminal) for an episode's chunks.
+
+    Returns (reward float32, terminal uint8, next_local int64, forced_terminal count).
+    """
+    last = length - 1
+    k = len(chunk_frames)
+    in_horizon = chunk_frames + chunk_size - 1 >= last
+    is_last = np.arange(k) == k - 1
+    terminal = in_horizon | is_last
+    reward = (terminal & success).astype(np.float32)
+    next_local = np.where(terminal, -1, np.arange(k) + 1).astype(np.int64)
+    forced = int((is_last & ~in_horizon).sum())
+    return reward, terminal.astype(np.uint8), next_local, forced
+
+
+def rebuild_chunks(actions: np.ndarray, chunk_frames: np.ndarray, chunk_size: int = CHUNK_SIZE) -> np.ndarray:
+    """(k, chunk_size, A) raw executed actions following each chunk point; past the end the last action repeats.
+
+    Repeating the last action is what a position-controlled robot does when its queue runs dry.
+    """
+    idx = np.minimum(chunk_frames[:, None] + np.arange(chunk_size)[None, :], len(actions) - 1)
+    return actions[idx]
+
+
+def _numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+def read_episode(ds, plan: EpisodePlan, cameras: list[str]) -> dict[str, Any]:
+    """Raw state, images and chunks of an episode's chunk frames (images decoded only for those frames)."""
+    meta = ds.meta.episodes[plan.episode_index]
+    start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+    hf = ds.hf_dataset.with_format("numpy")
+    rows = (start + plan.chunk_frames).tolist()
+    columns = ["observation.state", "timestamp"] + (["chunk.actions"] if plan.chunk_source == SOURCE_SAMPLER else [])
+    picked = hf.select_columns(columns)[rows] if rows else {c: np.zeros((0,)) for c in columns}
+    out: dict[str, Any] = {"state": np.asarray(picked["observation.state"], dtype=np.float32).reshape(len(rows), -1)}
+    if plan.chunk_source == SOURCE_SAMPLER:
+        out["actions"] = np.asarray(picked["chunk.actions"], dtype=np.float32).reshape(len(rows), CHUNK_SIZE, -1)
+    else:
+        executed = np.asarray(hf.select_columns(["action"])[start:stop]["action"], dtype=np.float32)
+        out["raw_actions"] = rebuild_chunks(executed, plan.chunk_frames)
+    out["images"] = {}
+    for cam in cameras:
+        key = IMAGE_PREFIX + cam
+        if not rows:
+            h, w = ds.meta.features[key]["shape"][:2]
+            out["images"][cam] = np.zeros((0, h, w, 3), np.uint8)
+        elif key in ds.meta.video_keys:
+            out["images"][cam] = _decode_video(ds, plan.episode_index, key, np.asarray(picked["timestamp"]).reshape(-1))
+        else:
+            pil = ds.hf_dataset.with_format(None).select_columns([key])[rows][key]
+            out["images"][cam] = np.stack([np.asarray(im.convert("RGB"), dtype=np.uint8) for im in pil])
+    return out
+
+
+def _decode_video(ds, episode_index: int, key: str, timestamps: np.ndarray) -> np.ndarray:
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    meta = ds.meta.episodes[episode_index]
+    shift = float(meta[f"videos/{key}/from_timestamp"])
+    path = Path(ds.root) / ds.meta.get_video_file_path(episode_index, key)
+    frames = decode_video_frames(path, [shift + float(t) for t in timestamps], ds.tolerance_s, "pyav", return_uint8=True)
+    return frames.permute(0, 2, 3, 1).contiguous().numpy()  # (k, C, H, W) -> (k, H, W, 3) as the env gives them
+
+
+# --- 3. the whole alignment -------------------------------------------------------------------
+def resolve_policy(policy, sessions: dict[Path, Any], datasets: list[Path]):
+    """The FrozenPolicy whose statistics normalize the data: `policy` if given, else the sessions' one.
+
+    Every dataset recorded by `qgf record` names its policy; all must match the one used here,
+    because the sampler's stored chunks are already normalized with that policy's statistics.
+    """
+    if policy is None:
+        recorded = {p: s.policy for p, s in sessions.items() if s is not None and s.policy}
+        missing = [p for p in datasets if p not in recorded]
+        if missing:
+            raise QGFError(f"{missing[0]} has no qgf_session.json naming the policy that recorded it; pass --policy.")
+        prints = {r.get("fingerprint") for r in recorded.values()}
+        if len(prints) > 1:
+            raise QGFError("The datasets were recorded with different policies; align each policy's datasets into its own file.")
+        first = next(iter(recorded.values()))
+        spec = first.get("path") or first.get("name")
+        policy = _load_policy(spec, hint="pass --policy with its checkpoint directory")
+    elif isinstance(policy, (str, Path)):
+        policy = _load_policy(str(policy), hint="pass a SmolVLA checkpoint directory")
+    fingerprint = policy.identity.get("fingerprint")
+    for path, session in sessions.items():
+        if session is not None and session.policy and session.policy.get("fingerprint") != fingerprint:
+            raise QGFError(
+                f"{path} was recorded with policy {session.policy.get('name')!r} (fingerprint {session.policy.get('fingerprint')}) "
+                f"but the policy given is {policy.identity.get('name')!r} ({fingerprint}); pass the recording policy or align it separately."
+            )
+    return policy
+
+
+def _load_policy(spec: str, *, hint: str):
+    from qgf_core.policy import load_policy
+
+    if spec is None:
+        raise QGFError(f"No policy is recorded for these datasets; {hint}.")
+    return load_policy(spec)
+
+
+def align(
+    datasets: list[Path],
+    out: Path,
+    *,
+    policy=None,
+    val_episodes: int | None = None,
+    seed: int = 0,
+    skip_unlabelled: bool = False,
+    replan_every: int | None = None,
+    console=None,
+) -> AlignSummary:
+    """Align recorded datasets into a chunk store at `out` (written to a temp file, then renamed).
+
+    `policy`: a FrozenPolicy, a checkpoint spec, or None for the policy named in each qgf_session.json.
+    `replan_every`: chunk spacing for datasets without stored chunks (default: the session's, else 50).
+    """
+    from qgf_core.chunks.store import StoreWriter, open_store
+    from qgf_core.progress import progress
+    from qgf_core.rollouts.labels import read_labels
+    from qgf_core.rollouts.session import read_session, session_path
+
+    t0 = time.perf_counter()
+    datasets = find_datasets(datasets)
+    if not datasets:
+        raise QGFError("No datasets to align; pass a dataset directory or a folder of them.")
+    if replan_every is not None and replan_every < 1:
+        raise QGFError(f"--replan-every must be at least 1, got {replan_every}.")
+    sessions = {p: read_session(p) if session_path(p).exists() else None for p in datasets}
+    policy = resolve_policy(policy, sessions, datasets)
+
+    # 1. plans from metadata only
+    opened, plans, skipped = {}, [], []
+    for path in datasets:
+        ds = open_dataset(path)
+        opened[path] = ds
+        every = _replan_every(replan_every, sessions[path])
+        plans += plan_dataset(ds, labels=read_labels(path), replan_every=every, skip_unlabelled=skip_unlabelled, skipped=skipped)
+    if not plans:
+        raise QGFError("No labelled episodes to align; label them with `qgf label`.")
+    split_episodes(plans, val_episodes, seed)
+    cameras, fps, state_dim, action_dim, image_hw = _common_layout(opened)
+    sources = {p.chunk_source for p in plans}
+    chunk_source = sources.pop() if len(sources) == 1 else "mixed"
+
+    # 2. episodes -> store
+    writer = StoreWriter(out, cameras={c: image_hw[c] for c in cameras}, state_dim=state_dim, action_dim=action_dim, chunk_size=CHUNK_SIZE)
+    forced = 0
+    try:
+        total_frames = sum(len(p.chunk_frames) for p in plans)
+        with progress(console) as bar:
+            task = bar.add_task("align", total=total_frames, info="")
+            for plan in plans:
+                ep = read_episode(opened[plan.dataset], plan, cameras)
+                state = _numpy(policy.normalize_state(ep["state"])).reshape(len(plan.chunk_frames), state_dim)
+                if plan.chunk_source == SOURCE_SAMPLER:
+                    actions = ep["actions"]  # the sampler's output: already normalized by this policy
+                else:
+                    raw = ep["raw_actions"]
+                    actions = _numpy(policy.normalize_actions(raw.reshape(-1, action_dim))).reshape(raw.shape)
+                reward, terminal, next_local, n_forced = chunk_transitions(plan.chunk_frames, plan.length, plan.outcome == "success")
+                forced += n_forced
+                writer.add_episode(
+                    dataset=plan.dataset.name, episode_index=plan.episode_index, outcome=plan.outcome, split=plan.split,
+                    chunk_source=plan.chunk_source, images=ep["images"], state=state, frame_index=plan.chunk_frames,
+                    next_local=next_local, actions=actions, reward=reward, terminal=terminal,
+                )
+                done = writer.num_frames
+                rate = done / max(time.perf_counter() - t0, 1e-9)
+                bar.update(task, completed=done, info=f"{rate:,.0f} frames/s")
+        # Chunk spacing used for each rebuilt dataset (sampler datasets keep the points they recorded).
+        rebuilt = sorted({p.dataset for p in plans if p.chunk_source == SOURCE_REBUILT})
+        extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt}}
+        writer.commit(policy=policy.identity, chunk_source=chunk_source, fps=fps, split_seed=seed, extra=extra)
+    except BaseException:
+        writer.abort()
+        raise
+
+    # 3. Table I of the finished file
+    with open_store(out) as store:
+        table = store.summary()
+    seconds = time.perf_counter() - t0
+    return AlignSummary(out=Path(out), table=table, skipped_unlabelled=skipped, forced_terminal=forced,
+                        frames=table.frames, seconds=seconds, frames_per_s=table.frames / max(seconds, 1e-9))
+
+
+def _replan_every(given: int | None, session) -> int:
+    """Chunk spacing for a dataset without stored chunks: --replan-every, else the session's, else 50."""
+    if given is not None:
+        return given
+    return session.replan_every if session is not None else CHUNK_SIZE
+
+
+def _common_layout(opened: dict) -> tuple[list[str], int, int, int, dict[str, tuple[int, int]]]:
+    """Cameras, fps, state/action dims and image sizes shared by every dataset (one file, one layout)."""
+    first_path, first = next(iter(opened.items()))
+    cameras = dataset_cameras(first)
+    layout = None
+    for path, ds in opened.items():
+        cams = dataset_cameras(ds)
+        this = (
+            cams, int(ds.meta.fps), int(ds.meta.features["observation.state"]["shape"][0]),
+            int(ds.meta.features["action"]["shape"][0]),
+            {c: tuple(int(v) for v in ds.meta.features[IMAGE_PREFIX + c]["shape"][:2]) for c in cams},
+        )
+        if layout is None:
+            layout = this
+        elif this != layout:
+            raise QGFError(
+                f"{path} differs from {first_path} in cameras, fps, state/action size or image size; align them into separate files."
+            )
+    return cameras, layout[1], layout[2], layout[3], layout[4]
