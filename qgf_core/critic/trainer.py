@@ -279,6 +279,9 @@ def train_critic(
     val_loader = _loader(val_set, val_indices, iql.batch_size, iql.num_workers)
     steps_per_member = -(-len(epoch_order(len(train_set), iql.seed, 0, rank, world)) // iql.batch_size)
     main = accelerator.is_main_process
+
+    def member_tag(k: int) -> str:
+        return f" member {k + 1}/{iql.members}" if iql.members > 1 else ""
     examples, train_seconds = 0, 0.0
 
     with progress(console) as bar:
@@ -299,7 +302,7 @@ def train_critic(
                     bar.update(
                         task,
                         advance=1,
-                        info=f"epoch {epoch}/{iql.epochs} member {k + 1}/{iql.members} step {step}/{steps_per_member} "
+                        info=f"epoch {epoch}/{iql.epochs}{member_tag(k)} step {step}/{steps_per_member} "
                         f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s",
                     )
             train_time = time.perf_counter() - started
