@@ -60,6 +60,7 @@ class BottleToBoxEnv(gym.Env):
         self.task_description = TASK
         self.task = TASK
         self.metadata = dict(self.metadata, render_fps=self.config.fps)
+        self._max_episode_steps = self.config.max_steps  # lerobot_eval reads this through env.call
 
         self.model = mujoco.MjModel.from_xml_string(build_scene_xml(self.config))
         self.data = mujoco.MjData(self.model)

@@ -155,3 +155,24 @@ class ScriptedExpert:
         self.q_cmd = np.clip(q, self._lo, self._hi)
         self.gripper = gripper
         return np.append(self.q_cmd, gripper).astype(np.float32)
+
+
+def run_expert_episode(env: BottleToBoxEnv, seed: int, expert: ScriptedExpert | None = None) -> dict:
+    """One seeded episode of the scripted expert until its outcome: {"seed", "outcome", "steps", ...}."""
+    import time
+
+    expert = expert or ScriptedExpert(env)
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    start = time.perf_counter()
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    return {
+        "seed": seed,
+        "outcome": info["outcome"],
+        "failure_reason": info["failure_reason"],
+        "steps": info["steps"],
+        "wall_s": time.perf_counter() - start,
+    }

@@ -33,16 +33,18 @@ def _probe(backend: str, timeout_s: float = 30.0) -> tuple[bool, str]:
 def select_backend() -> str:
     """The MUJOCO_GL backend this process uses; chooses and sets it if mujoco is not imported yet."""
     chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
-    if chosen or "mujoco" in sys.modules:
+    if "mujoco" in sys.modules:
         return chosen or "default"
-    for backend in BACKENDS:
-        ok, _ = _probe(backend)
-        if ok:
-            os.environ["MUJOCO_GL"] = backend
-            return backend
-    # Nothing works: keep EGL so that the error a user sees names the preferred backend.
-    os.environ["MUJOCO_GL"] = "egl"
-    return "egl"
+    if not chosen:
+        chosen = next((backend for backend in BACKENDS if _probe(backend)[0]), None)
+        # Nothing works: keep EGL so that the error a user sees names the preferred backend.
+        chosen = chosen or "egl"
+        os.environ["MUJOCO_GL"] = chosen
+    if chosen in BACKENDS:
+        # mujoco sets PYOPENGL_PLATFORM on import and child processes inherit it; a stale value
+        # from a parent that used the other backend would make PyOpenGL refuse this one.
+        os.environ["PYOPENGL_PLATFORM"] = chosen
+    return chosen
 
 
 def check_rendering(size: int = 64) -> dict:
