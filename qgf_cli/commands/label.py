@@ -1,0 +1,120 @@
+"""`qgf label`: show and set the outcome of each recorded episode (labels live beside the dataset)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+SHORTCUTS = {"s": "success", "f": "failure", "t": "timeout"}
+
+
+def _episode_rows(dataset: Path) -> list[dict]:
+    """Index, duration, outcome and how it was set, for every episode of the dataset."""
+    from qgf_core.errors import QGFError
+    from qgf_core.rollouts.dataset import episode_lengths
+    from qgf_core.rollouts.labels import read_labels
+    from qgf_core.rollouts.session import read_session
+
+    lengths = episode_lengths(dataset)
+    labels = read_labels(dataset)
+    try:
+        session = read_session(dataset)
+        records = {e.episode_index: e for e in session.episodes}
+        fps = session.fps
+    except QGFError:  # a LeRobotDataset not recorded by qgf: durations from the frame count
+        records, fps = {}, 15
+    rows = []
+    for index, length in enumerate(lengths):
+        record = records.get(index)
+        label = labels.get(index)
+        duration = record.duration_s if record is not None and record.duration_s is not None else length / fps
+        rows.append({
+            "index": index, "frames": length, "duration_s": duration,
+            "outcome": label.outcome if label else None, "source": label.source if label else None,
+            "set_at": label.set_at if label else None, "changes": len(label.history) if label else 0,
+        })
+    return rows
+
+
+def _table(dataset: Path, rows: list[dict]):
+    from rich.table import Table
+
+    table = Table(title=f"{dataset}  ({len(rows)} episodes)")
+    for column in ("episode", "frames", "duration (s)", "outcome", "set by", "set at", "changes"):
+        table.add_column(column, justify="right" if column in ("episode", "frames", "duration (s)", "changes") else "left")
+    colour = {"success": "green", "failure": "red", "timeout": "yellow"}
+    for r in rows:
+        outcome = r["outcome"] or "-"
+        table.add_row(
+            str(r["index"]), str(r["frames"]), f"{r['duration_s']:.1f}",
+            f"[{colour.get(outcome, 'dim')}]{outcome}[/]", r["source"] or "-", (r["set_at"] or "-")[:16].replace("T", " "), str(r["changes"]),
+        )
+    return table
+
+
+def _interactive(dataset: Path, console) -> None:
+    """Ask for episode / outcome pairs until the operator enters an empty episode."""
+    from qgf_core.errors import QGFError
+    from qgf_core.rollouts.labels import check_outcome, set_label
+
+    while True:
+        rows = _episode_rows(dataset)
+        console.print(_table(dataset, rows))
+        answer = typer.prompt("Episode to label (empty to finish)", default="", show_default=False).strip()
+        if not answer:
+            return
+        try:
+            index = int(answer)
+            outcome = typer.prompt("Outcome [s]uccess / [f]ailure / [t]imeout").strip().lower()
+            outcome = check_outcome(SHORTCUTS.get(outcome, outcome))
+            label = set_label(dataset, index, outcome, "operator", known_episodes=len(rows))
+        except ValueError:
+            console.print(f"[red]{answer!r} is not an episode number.[/red]")
+            continue
+        except QGFError as exc:  # a typo should not end the session
+            console.print(f"[red]{exc}[/red]")
+            continue
+        console.print(f"Episode {index}: [bold]{label.outcome}[/bold] (set by operator)")
+
+
+def command(
+    dataset: Annotated[Path, typer.Argument(help="A dataset directory written by `qgf record` (data/raw/<name>).", show_default=False)],
+    episode: Annotated[Optional[int], typer.Option("--episode", "-e", help="Episode index to label (with --outcome).", show_default=False)] = None,
+    outcome: Annotated[Optional[str], typer.Option("--outcome", "-o", help="success, failure or timeout (with --episode).", show_default=False)] = None,
+    list_only: Annotated[bool, typer.Option("--list", help="Print the table of episodes and their outcomes, change nothing.")] = False,
+) -> None:
+    """Show each episode's outcome and how it was set; set outcomes by hand.
+
+    Simulator episodes arrive labelled by the simulator; a label set here is recorded as the
+    operator's and overrides it, and every earlier label stays in the history
+    (`qgf_labels.json` beside the dataset). Recorded frames are never rewritten.
+    Without options the table is shown and you are asked for episodes and outcomes.
+
+    Example: qgf label data/raw/baseline-20250101-120000 --episode 3 --outcome failure
+
+    Example: qgf label data/raw/baseline-20250101-120000 --list
+    """
+    from rich.console import Console
+
+    from qgf_core.errors import QGFError
+    from qgf_core.rollouts.labels import check_outcome, set_label
+
+    console = Console()
+    rows = _episode_rows(dataset)  # also checks that the dataset exists and is a LeRobotDataset
+    if (episode is None) != (outcome is None):
+        raise QGFError("Pass --episode N and --outcome success|failure|timeout together (or neither, to label interactively).")
+    if list_only and episode is not None:
+        raise QGFError("--list only prints the table; leave out --episode/--outcome, or --list.")
+    if list_only:
+        console.print(_table(dataset, rows))
+        return
+    if episode is not None:
+        value = check_outcome(SHORTCUTS.get(outcome.strip().lower(), outcome))
+        label = set_label(dataset, episode, value, "operator", known_episodes=len(rows))
+        previous = label.history[-1] if label.history else None
+        was = f" (was {previous['outcome']}, set by {previous['source']})" if previous else ""
+        console.print(f"Episode {episode} of {dataset}: [bold]{label.outcome}[/bold], set by operator{was}.")
+        return
+    _interactive(dataset, console)

@@ -1,0 +1,85 @@
+"""`qgf record`: rollouts of the frozen (or critic-guided) policy into a LeRobotDataset, with outcomes."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from qgf_cli.options import BetaOpt, CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt
+
+
+def default_condition(critic: str | None, beta: float) -> str:
+    return f"qgf-beta{beta:g}" if critic is not None else "baseline"
+
+
+def default_name(condition: str) -> str:
+    safe = "".join(c if c.isalnum() or c in "-_." else "-" for c in condition)
+    return f"{safe}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def command(
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record (appended after existing ones with --resume).")] = 10,
+    name: Annotated[Optional[str], typer.Option("--name", help="Session name: the dataset goes to data/raw/<name> (default: condition + timestamp).", show_default=False)] = None,
+    policy: PolicyOpt = None,
+    critic: CriticOpt = None,
+    beta: BetaOpt = 2.0,
+    condition: Annotated[Optional[str], typer.Option("--condition", help="Free-text tag stored with the data (default: baseline, or qgf-beta<beta> with a critic).", show_default=False)] = None,
+    distractor: Annotated[bool, typer.Option("--distractor", help="Simulator: put the yellow tape-measure distractor into the scene.")] = False,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Session seed: episode i uses seed + i for the scene and the sampler noise (default 0; with --resume the stored one).", show_default=False)] = None,
+    timeout_s: Annotated[float, typer.Option("--timeout-s", help="The paper's clock: seconds from the first motion until the episode is a timeout.")] = 180.0,
+    replan_every: Annotated[int, typer.Option("--replan-every", help="Execute this many actions of each 50-step chunk before asking for the next (smaller: overlapping chunks).")] = 50,
+    image_size: Annotated[int, typer.Option("--image-size", help="Simulator: camera image height = width in pixels (the shipped policy sees 64).")] = 64,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Dataset directory (default: data/raw/<name>).", show_default=False)] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Append episodes to an existing dataset recorded with the same settings.")] = False,
+    device: DeviceOpt = "auto",
+    data_dir: DataDirOpt = None,
+    robot_config: Annotated[Optional[Path], typer.Option("--robot-config", help="A lerobot RobotConfig file (json/yaml, as lerobot-record uses) to record on a robot instead of the simulator.", show_default=False)] = None,
+    server: Annotated[Optional[str], typer.Option("--server", help="Get chunks from a `qgf serve` server at HOST:PORT instead of running the policy here.", show_default=False)] = None,
+    video: Annotated[Optional[bool], typer.Option("--video/--no-video", help="Store cameras as videos (default: images in the simulator, videos on a robot).", show_default=False)] = None,
+    outcome_from: Annotated[Optional[str], typer.Option("--outcome-from", help="Robot: answer the end-of-episode questions from this comma-separated list (e.g. success,failure) instead of asking.", show_default=False, hidden=True)] = None,
+) -> None:
+    """Record episodes of the frozen policy (or, with --critic, of the guided sampler) into a LeRobotDataset.
+
+    Each frame keeps both camera images, the state, the executed action and, where a chunk was
+    produced, the sampler's normalized chunk. Simulator episodes are labelled by the simulator; on a
+    robot the operator is asked for each outcome (timeouts come from the clock). Ctrl-C keeps every
+    finished episode.
+
+    Example: qgf record --episodes 40 --seed 100000
+
+    Example: qgf record --episodes 40 --critic latest --beta 2 --seed 100000
+    """
+    from rich.console import Console
+
+    from qgf_core.errors import QGFError
+    from qgf_core.paths import raw_dir, resolve_critic
+
+    console = Console(stderr=True)
+    critic_dir = resolve_critic(critic, data_dir)
+    condition = condition or default_condition(critic, beta)
+    name = name or (out.name if out is not None else default_name(condition))
+    root = out if out is not None else raw_dir(data_dir) / name
+    if resume and not root.exists():
+        raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
+
+    from qgf_core.rollouts.recorder import RecordRequest, record
+
+    request = RecordRequest(
+        root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, beta=beta if critic_dir is not None else None,
+        condition=condition, distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
+        image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
+        outcome_from=outcome_from.split(",") if outcome_from else None,
+    )
+    figures = record(request, console=console)
+    rate = f"{figures.successes}/{figures.done}"
+    console.print(
+        f"[green]Recorded {figures.done} episode(s) into {root}[/green]: {rate} successes, "
+        f"{figures.steps} steps, {figures.steps_per_s:.1f} steps/s"
+        + ("" if not figures.done else f", {figures.wall_s / figures.done:.2f} s wall per episode")
+    )
+    if not math.isfinite(beta) and critic_dir is not None:
+        console.print("[yellow]beta is inf: the critic only scored the chunks, it did not guide them.[/yellow]")
