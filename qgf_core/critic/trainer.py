@@ -69,8 +69,11 @@ def _loader(dataset, indices, batch_size: int, num_workers: int):
     import torch
 
     subset = torch.utils.data.Subset(dataset, indices)
+    # Own generator: otherwise every new loader iterator draws a seed from torch's global RNG, and the
+    # dropout sequence would depend on how many loaders were opened (validation, resume).
     return torch.utils.data.DataLoader(
-        subset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=dataset.collate, persistent_workers=False
+        subset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=dataset.collate,
+        generator=torch.Generator().manual_seed(0),
     )
 
 
