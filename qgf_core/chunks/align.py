@@ -53,8 +53,9 @@ class AlignSummary:
     skipped_unlabelled: list[str] = field(default_factory=list)  # "<dataset> episode <i>" left out (--skip-unlabelled)
     forced_terminal: int = 0  # chunks made terminal only because no later chunk exists in their episode
     frames: int = 0  # observation frames stored
-    seconds: float = 0.0  # wall time of the whole alignment
-    frames_per_s: float = 0.0  # stored frames per second of wall time
+    seconds: float = 0.0  # wall time of the whole call (imports and policy loading included)
+    write_seconds: float = 0.0  # wall time reading episodes and writing the store
+    frames_per_s: float = 0.0  # stored frames per second of write_seconds
 
 
 # --- 1. datasets and plans ----------------------------------------------------------------------
@@ -318,6 +319,7 @@ def align(
     # 2. episodes -> store
     writer = StoreWriter(out, cameras={c: image_hw[c] for c in cameras}, state_dim=state_dim, action_dim=action_dim, chunk_size=CHUNK_SIZE)
     forced = 0
+    t_write = time.perf_counter()  # throughput excludes imports and policy loading
     try:
         total_frames = sum(len(p.chunk_frames) for p in plans)
         with progress(console) as bar:
@@ -338,12 +340,13 @@ def align(
                     next_local=next_local, actions=actions, reward=reward, terminal=terminal,
                 )
                 done = writer.num_frames
-                rate = done / max(time.perf_counter() - t0, 1e-9)
+                rate = done / max(time.perf_counter() - t_write, 1e-9)
                 bar.update(task, completed=done, info=f"{rate:,.0f} frames/s")
         # Chunk spacing used for each rebuilt dataset (sampler datasets keep the points they recorded).
         rebuilt = sorted({p.dataset for p in plans if p.chunk_source == SOURCE_REBUILT})
         extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt}}
         writer.commit(policy=policy.identity, chunk_source=chunk_source, fps=fps, split_seed=seed, extra=extra)
+        write_seconds = time.perf_counter() - t_write
     except BaseException:
         writer.abort()
         raise
@@ -351,9 +354,9 @@ def align(
     # 3. Table I of the finished file
     with open_store(out) as store:
         table = store.summary()
-    seconds = time.perf_counter() - t0
     return AlignSummary(out=Path(out), table=table, skipped_unlabelled=skipped, forced_terminal=forced,
-                        frames=table.frames, seconds=seconds, frames_per_s=table.frames / max(seconds, 1e-9))
+                        frames=table.frames, seconds=time.perf_counter() - t0, write_seconds=write_seconds,
+                        frames_per_s=table.frames / max(write_seconds, 1e-9))
 
 
 def _replan_every(given: int | None, session) -> int:
