@@ -22,3 +22,7 @@ CriticOpt = Annotated[
     typer.Option("--critic", help="Critic directory from `qgf train`, or `latest` for the newest under data/critics/.", show_default=False),
 ]
 BetaOpt = Annotated[float, typer.Option("--beta", help="Guidance strength: v_guided = v - clip(g)/beta (smaller is stronger; inf disables).")]
+RecordedPolicyOpt = Annotated[
+    Optional[str],
+    typer.Option("--policy", help="SmolVLA checkpoint directory or hub id (default: the policy recorded with the data).", show_default=False),
+]
