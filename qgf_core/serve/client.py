@@ -1,0 +1,166 @@
+"""`RemoteChunkSource`: the recorder's ChunkSource, answered by a `qgf serve` server over lerobot's protocol.
+
+It speaks exactly what lerobot's `robot_client` speaks (lerobot's generated gRPC stubs, pickled
+`RemotePolicyConfig`, `TimedObservation`, list of `TimedAction`), one observation at a time:
+SendObservations (must_go) then GetActions. So an episode recorded through it is an episode of the
+served path. The simulator's policy-keyed observation is turned into a robot's raw dict (one float
+per state name, one image per camera) and announced with lerobot's `hw_to_dataset_features`.
+
+The normalized chunk and the guidance diagnostics come back as extra attributes of the
+`TimedAction`s (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets.
+"""
+
+from __future__ import annotations
+
+import pickle  # nosec - lerobot's protocol; talk only to servers you trust
+import time
+from typing import Any
+
+import numpy as np
+
+from qgf_core.errors import QGFError
+from qgf_core.rollouts.sources import ChunkOutput
+from qgf_core.serve.configuration_serve import SERVED_METADATA, SERVED_POLICY
+
+IMAGES_PREFIX = "observation.images."
+STATE_KEY = "observation.state"
+# Names under which the simulator's 8 state values travel (7 joints + gripper), like a lerobot robot's motors.
+SIM_STATE_NAMES = tuple(f"joint_{i}.pos" for i in range(1, 8)) + ("gripper.pos",)
+
+
+class RemoteChunkSource:
+    """ChunkSource over gRPC: `next_chunk(observation, task) -> ChunkOutput` from a `qgf serve` at host:port."""
+
+    def __init__(
+        self,
+        host_port: str,
+        *,
+        policy: str = SERVED_POLICY,
+        state_names: tuple[str, ...] | None = None,
+        actions_per_chunk: int = 50,
+        timeout_s: float = 30.0,
+    ):
+        import grpc
+        from lerobot.transport import services_pb2_grpc
+        from lerobot.transport.utils import grpc_channel_options
+
+        self.host_port = host_port
+        self.policy = policy
+        self.state_names = state_names
+        self.actions_per_chunk = actions_per_chunk
+        self.timeout_s = timeout_s
+        self.channel = grpc.insecure_channel(host_port, grpc_channel_options())
+        self.stub = services_pb2_grpc.AsyncInferenceStub(self.channel)
+        self._features: dict | None = None
+        self._timestep = 0
+        self._seed: int | None = None
+        served = self._ready()
+        self.served = served
+        self.policy_identity: dict = served["policy"]  # what the recorder stores in the session
+        self.critic_identity: dict | None = served.get("critic")
+        self.guidance: dict | None = served.get("guidance")
+        self.camera_keys: list[str] = list(served.get("cameras") or [])
+
+    # ------------------------------------------------------------------ protocol helpers
+
+    def _rpc(self, what: str, call, *args):
+        import grpc
+
+        try:
+            return call(*args, timeout=self.timeout_s)
+        except grpc.RpcError as exc:
+            code = exc.code()
+            if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+                raise QGFError(f"No qgf server answered at {self.host_port} ({what}: {code.name}); start one with `qgf serve` or check --server.") from None
+            raise QGFError(f"The server at {self.host_port} refused {what}: {exc.details()}") from None
+
+    def _raw_observation(self, observation: dict[str, Any], task: str) -> dict[str, Any]:
+        state = np.asarray(observation[STATE_KEY], dtype=np.float32).reshape(-1)
+        names = self.state_names or (SIM_STATE_NAMES if state.shape[0] == len(SIM_STATE_NAMES) else tuple(f"state_{i}" for i in range(state.shape[0])))
+        if len(names) != state.shape[0]:
+            raise QGFError(f"The observation has {state.shape[0]} state values but {len(names)} state names were given.")
+        raw: dict[str, Any] = {name: float(v) for name, v in zip(names, state)}
+        for key, value in observation.items():
+            if key.startswith(IMAGES_PREFIX):
+                raw[key.removeprefix(IMAGES_PREFIX)] = np.asarray(value)
+        raw["task"] = task
+        return raw
+
+    def _ready(self) -> dict:
+        """Ready (the handshake every lerobot client starts with); a qgf server answers with what it serves."""
+        import json
+
+        from lerobot.transport import services_pb2
+
+        _, call = self._rpc("Ready", self.stub.Ready.with_call, services_pb2.Empty())
+        for key, value in call.trailing_metadata() or ():
+            if key == SERVED_METADATA:
+                return json.loads(value)
+        raise QGFError(f"The server at {self.host_port} answers lerobot's protocol but is not a qgf server; start it with `qgf serve`.")
+
+    def _connect(self, raw: dict[str, Any]) -> None:
+        """SendPolicyInstructions, announcing this observation's cameras and state like a lerobot robot."""
+        from lerobot.async_inference.helpers import RemotePolicyConfig
+        from lerobot.transport import services_pb2
+        from lerobot.utils.feature_utils import hw_to_dataset_features
+
+        hw = {k: (tuple(v.shape) if isinstance(v, np.ndarray) else float) for k, v in raw.items() if k != "task"}
+        features = hw_to_dataset_features(hw, "observation", use_video=False)
+        config = RemotePolicyConfig("smolvla", self.policy, features, self.actions_per_chunk, "cpu")
+        self._rpc("the policy instructions", self.stub.SendPolicyInstructions, services_pb2.PolicySetup(data=pickle.dumps(config)))
+        self._features = features
+
+    # ------------------------------------------------------------------ ChunkSource
+
+    def start_episode(self, seed: int | None) -> None:
+        """The server reseeds its noise from the next observation's `qgf.noise_seed` (reproducible episodes)."""
+        self._seed = None if seed is None else int(seed)
+
+    def send(self, raw: dict[str, Any]) -> None:
+        """Send one raw observation (must_go, so the server never skips it)."""
+        from lerobot.async_inference.helpers import TimedObservation
+        from lerobot.transport import services_pb2
+        from lerobot.transport.utils import send_bytes_in_chunks
+
+        obs = TimedObservation(timestamp=time.time(), timestep=self._timestep, observation=raw, must_go=True)
+        payload = pickle.dumps(obs)  # nosec
+        self._rpc(f"observation #{self._timestep}", self.stub.SendObservations, send_bytes_in_chunks(payload, services_pb2.Observation, silent=True))
+
+    def receive(self) -> list:
+        """GetActions until the chunk comes (the server answers empty while it waits for an observation)."""
+        from lerobot.transport import services_pb2
+
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            reply = self._rpc("GetActions", self.stub.GetActions, services_pb2.Empty())
+            if reply.data:
+                return pickle.loads(reply.data)  # nosec
+        raise QGFError(f"The server at {self.host_port} sent no chunk within {self.timeout_s:.0f} s; see its console for the error.")
+
+    def next_chunk(self, observation: dict[str, Any], task: str) -> ChunkOutput:
+        raw = self._raw_observation(observation, task)
+        if self._features is None:
+            self._connect(raw)
+        if self._seed is not None:
+            raw["qgf.noise_seed"] = self._seed
+            self._seed = None
+        self.send(raw)
+        timed = self.receive()
+        self._timestep += len(timed)
+        if not timed or not hasattr(timed[0], "qgf_chunk"):
+            raise QGFError(f"The server at {self.host_port} is not a qgf server (its actions carry no normalized chunk); start it with `qgf serve`.")
+        actions = np.stack([np.asarray(a.get_action(), dtype=np.float32) for a in timed])
+        chunk = np.stack([np.asarray(a.qgf_chunk, dtype=np.float32) for a in timed])
+        diagnostics = getattr(timed[0], "qgf_diagnostics", None)
+        # Like the in-process source: diagnostics only when a critic scored the chunk.
+        scored = diagnostics is not None and diagnostics.get("q_unguided") is not None or (diagnostics or {}).get("q_guided") is not None
+        return ChunkOutput(actions=actions, chunk=chunk, diagnostics=diagnostics if scored else None)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

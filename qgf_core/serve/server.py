@@ -1,0 +1,451 @@
+"""`QGFPolicyServer`: lerobot's async-inference `PolicyServer`, serving the frozen SmolVLA with QGF guidance.
+
+The stock `robot_client` (any robot lerobot drives) talks to it unchanged: Ready ->
+SendPolicyInstructions -> SendObservations / GetActions, every payload a pickle. What changes is on
+this side only:
+
+- the policy (and the critic it belongs to) is loaded once at start-up through `load_policy` /
+  `load_critic`; SendPolicyInstructions checks that the client asks for that policy and announces
+  the cameras and state the policy needs, instead of loading whatever it names;
+- every observation is checked (cameras, image dtype and shape, state names, finite values); a bad
+  one is answered with INVALID_ARGUMENT and one sentence, and the server keeps serving;
+- a chunk is `FrozenPolicy.predict_chunk` with the critic and guidance config: the visual tokens come
+  from that same forward pass (one image encoding per chunk, shared by policy and critic);
+- every chunk is logged (latency split into policy and guidance time, Q before / after guidance) to
+  JSONL, with a summary line every N chunks;
+- each returned `TimedAction` also carries `qgf_chunk` (its normalized action) and the first one
+  `qgf_diagnostics`; a stock client ignores them, `RemoteChunkSource` records them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pickle  # nosec - the protocol is lerobot's; binding is loopback-only unless --allow-remote
+import sys
+import threading
+import time
+from concurrent import futures
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import grpc
+import torch
+
+
+def _import_policy_server():
+    """lerobot's PolicyServer, imported without the ./logs/policy_server_<time>.log its class body creates."""
+    from lerobot.async_inference import helpers
+
+    if "lerobot.async_inference.policy_server" not in sys.modules:
+        original = helpers.get_logger
+        helpers.get_logger = lambda name, log_to_file=True: original(name, log_to_file=False)
+        try:
+            import lerobot.async_inference.policy_server  # noqa: F401
+        finally:
+            helpers.get_logger = original
+    from lerobot.async_inference import policy_server
+
+    return policy_server
+
+
+_ps = _import_policy_server()
+PolicyServer = _ps.PolicyServer
+
+from lerobot.async_inference.configs import PolicyServerConfig  # noqa: E402
+from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation  # noqa: E402,F401
+from lerobot.transport import services_pb2, services_pb2_grpc  # noqa: E402
+from lerobot.transport.utils import receive_bytes_in_chunks  # noqa: E402
+from lerobot.utils.feature_utils import build_dataset_frame  # noqa: E402
+
+from qgf_core.errors import QGFError  # noqa: E402
+from qgf_core.serve.chunk_log import ChunkLog  # noqa: E402
+from qgf_core.serve.configuration_serve import (  # noqa: E402
+    DEFAULT_PORT,
+    SERVED_METADATA,
+    SERVED_POLICY,
+    ServeConfig,
+    check_bind_address,
+    default_log_path,
+)
+from qgf_core.serve.validation import check_instructions, check_observation  # noqa: E402
+
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # lerobot sends observations in chunks of this size or less
+
+
+def _sync(device) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+class _MarkBackward(torch.autograd.Function):
+    """Identity on Q whose backward notes when the critic's gradient computation starts."""
+
+    @staticmethod
+    def forward(ctx, q, clock):
+        ctx.clock = clock
+        return q.view_as(q)
+
+    @staticmethod
+    def backward(ctx, grad):
+        ctx.clock.backward_started()
+        return grad, None
+
+
+class TimedCritic:
+    """The critic, with the time spent in it (forward passes and their gradients) added up per chunk.
+
+    Guidance time = time inside this wrapper; policy time = the rest of sampling. Everything else is
+    delegated to the wrapped critic, so the guided sampler sees the same module.
+    """
+
+    def __init__(self, critic, device):
+        self.critic = critic
+        self.device = device
+        self.seconds = 0.0
+        self._backward_t0 = 0.0
+
+    def __getattr__(self, name):  # training / eval / train / qgf_config ... of the wrapped critic
+        return getattr(self.__dict__["critic"], name)
+
+    def __call__(self, state, tokens, actions):
+        _sync(self.device)
+        t0 = time.perf_counter()
+        q = self.critic(state, tokens, actions)
+        if actions.requires_grad and torch.is_grad_enabled():
+            q = _MarkBackward.apply(q, self)
+            actions.register_hook(self._backward_done)  # fires once d q / d actions is computed
+        _sync(self.device)
+        self.seconds += time.perf_counter() - t0
+        return q
+
+    def backward_started(self) -> None:
+        _sync(self.device)
+        self._backward_t0 = time.perf_counter()
+
+    def _backward_done(self, grad):
+        _sync(self.device)
+        self.seconds += time.perf_counter() - self._backward_t0
+        return None
+
+
+def _first(x) -> float | None:
+    if x is None:
+        return None
+    value = float(x.reshape(-1)[0]) if hasattr(x, "reshape") else float(x[0])
+    return value if math.isfinite(value) else None
+
+
+def chunk_diagnostics(diagnostics) -> dict:
+    """The per-chunk figures worth logging from a GuidanceDiagnostics (batch row 0)."""
+    if diagnostics is None:
+        return {"guided": False, "q_unguided": None, "q_guided": None, "delta_q": None}
+    q_u, q_g = _first(diagnostics.q_unguided), _first(diagnostics.q_guided)
+    grad = diagnostics.grad_norm[:, 0]
+    guided = grad[~torch.isnan(grad)]
+    return {
+        "guided": bool(diagnostics.guided),
+        "beta": diagnostics.beta,
+        "q_unguided": q_u,
+        "q_guided": q_g,
+        "delta_q": (q_g - q_u) if (q_u is not None and q_g is not None) else None,
+        "q_members": diagnostics.q_members[0].tolist() if diagnostics.q_members is not None else None,
+        "grad_norm_mean": float(guided.mean()) if guided.numel() else None,
+        "clipped_steps": int(diagnostics.clipped[:, 0].sum()),
+        "correction_norm_mean": float(diagnostics.correction_norm[:, 0].mean()),
+        "best_index": int(diagnostics.best_index[0]) if diagnostics.best_index is not None else None,
+    }
+
+
+class QGFPolicyServer(PolicyServer):
+    """lerobot's PolicyServer with a preloaded frozen SmolVLA, QGF guidance, checks and a chunk log."""
+
+    prefix = "qgf_serve"
+    logger = logging.getLogger("qgf.serve")  # lerobot's INFO line per observation would drown the summary
+
+    def __init__(
+        self,
+        frozen,
+        critic=None,
+        guidance=None,
+        *,
+        fps: int = 15,
+        obs_queue_timeout: float = 2.0,
+        noise_seed: int | None = None,
+        chunk_log: ChunkLog | None = None,
+        log_every: int = 10,
+        say: Callable[[str], None] = print,
+        critic_dir: Path | None = None,
+    ):
+        super().__init__(PolicyServerConfig(port=DEFAULT_PORT, fps=fps, inference_latency=0.0, obs_queue_timeout=obs_queue_timeout))
+        self.logger.setLevel(logging.WARNING)
+        self.frozen = frozen
+        self.critic = TimedCritic(critic, frozen.device) if critic is not None else None
+        self.guidance = guidance if critic is not None else None
+        self.critic_dir = critic_dir
+        # What the stock PolicyServer would have set in SendPolicyInstructions.
+        self.policy = frozen.policy
+        self.policy_type = "smolvla"
+        self.device = frozen.device
+        self.preprocessor, self.postprocessor = frozen.preprocessor, frozen.postprocessor
+        self.actions_per_chunk = frozen.chunk_size
+        self.rename_map: dict[str, str] = {}
+        self.noise_seed = noise_seed
+        self.generator = torch.Generator(device="cpu")
+        self._reseed()
+        self.chunk_log = chunk_log or ChunkLog(None)
+        self.log_every = log_every
+        self.say = say
+        self._predict_lock = threading.Lock()  # one model, one noise generator: one chunk at a time
+        self._served_json = json.dumps(self.served())
+
+    # ------------------------------------------------------------------ protocol
+
+    def _reseed(self) -> None:
+        if self.noise_seed is not None:
+            self.generator.manual_seed(int(self.noise_seed))
+        else:
+            self.generator.seed()
+
+    def _refuse(self, context, code, message: str):
+        self.logger.warning(message)
+        self.chunk_log.reject(message, context.peer())
+        context.abort(code, message)  # raises: gRPC answers the client with this status and sentence
+
+    def served(self) -> dict:
+        """What this server serves, sent to clients as `qgf-served` metadata on Ready (stock clients ignore it)."""
+        from qgf_core.critic import critic_identity
+
+        return {
+            "policy": self.frozen.identity,
+            "critic": critic_identity(self.critic_dir) if self.critic_dir is not None else None,
+            "guidance": self.guidance.to_dict() if self.guidance is not None else None,
+            "cameras": list(self.frozen.camera_keys),
+            "state_dim": self.frozen.state_dim,
+            "chunk_size": self.frozen.chunk_size,
+        }
+
+    def Ready(self, request, context):  # noqa: N802
+        out = super().Ready(request, context)
+        self._reseed()  # a new client starts from the same noise stream
+        self.chunk_log.event("ready", client=context.peer())
+        context.set_trailing_metadata(((SERVED_METADATA, self._served_json),))
+        return out
+
+    def served_policy_mismatch(self, spec: str) -> str | None:
+        """None when `spec` names the served policy (path, name, same weights, or SERVED_POLICY)."""
+        ident = self.frozen.identity
+        if spec in (SERVED_POLICY, ident.get("path"), ident.get("name")):
+            return None
+        path = Path(str(spec)).expanduser()
+        served = Path(str(ident.get("path"))).expanduser()
+        if path.exists() and served.exists() and path.resolve() == served.resolve():
+            return None
+        if (path / "model.safetensors").is_file():
+            from qgf_core.policy import policy_identity
+
+            if policy_identity(path)["fingerprint"] == ident.get("fingerprint"):
+                return None
+        guided = f" guided by critic {self.critic_dir.name}" if self.critic_dir else ""
+        return (
+            f"This server serves policy {ident.get('name')!r} (fingerprint {ident.get('fingerprint')}){guided}, not {spec!r}; "
+            f"start the robot client with --pretrained_name_or_path={ident.get('path')} (or {SERVED_POLICY})."
+        )
+
+    def SendPolicyInstructions(self, request, context):  # noqa: N802
+        if not self.running:
+            self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, "The server is resetting; call Ready before sending policy instructions.")
+        try:
+            specs = pickle.loads(request.data)  # nosec
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure is the client's payload
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The policy instructions could not be unpickled ({type(exc).__name__}).")
+        if not isinstance(specs, RemotePolicyConfig):
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The policy instructions are a {type(specs).__name__}, not a lerobot RemotePolicyConfig.")
+        if specs.policy_type != "smolvla":
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"This server serves a SmolVLA; start the robot client with --policy_type=smolvla (got {specs.policy_type!r}).")
+        problem = self.served_policy_mismatch(specs.pretrained_name_or_path) or check_instructions(
+            specs.lerobot_features, self.frozen.camera_keys, self.frozen.state_dim, specs.rename_map
+        )
+        if problem:
+            self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, problem)
+        if str(specs.device) != str(self.frozen.device):
+            self.logger.warning(f"The client asked for device {specs.device!r}; this server runs the policy on {self.frozen.device!r}.")
+        self.lerobot_features = specs.lerobot_features
+        self.rename_map = dict(specs.rename_map or {})
+        self.actions_per_chunk = max(1, min(int(specs.actions_per_chunk), self.frozen.chunk_size))
+        self.chunk_log.event("instructions", client=context.peer(), policy=specs.pretrained_name_or_path, actions_per_chunk=self.actions_per_chunk)
+        return services_pb2.Empty()
+
+    def SendObservations(self, request_iterator, context):  # noqa: N802
+        data = receive_bytes_in_chunks(request_iterator, None, self.shutdown_event, "[qgf serve] observation")
+        if data is None:  # shutting down or reset mid-transfer
+            return services_pb2.Empty()
+        if self.lerobot_features is None:
+            self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, "No policy instructions yet; send SendPolicyInstructions (the robot client does it in start()) before observations.")
+        try:
+            observation = pickle.loads(data)  # nosec
+        except Exception as exc:  # noqa: BLE001
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The observation could not be unpickled ({type(exc).__name__}: {exc}).")
+        problem = check_observation(observation, self.lerobot_features, self.frozen.camera_keys, self.rename_map)
+        if problem:
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, problem)
+        self.fps_tracker.calculate_fps_metrics(observation.get_timestamp())
+        self._enqueue_observation(observation)
+        return services_pb2.Empty()
+
+    # ------------------------------------------------------------------ one chunk
+
+    def _policy_observation(self, raw: dict) -> dict:
+        """The robot's raw dict -> {"observation.images.<cam>": uint8 HxWx3, "observation.state": (S,)}."""
+        frame = build_dataset_frame(self.lerobot_features, raw, prefix="observation")
+        frame = {self.rename_map.get(k, k): v for k, v in frame.items()}
+        return {k: (v.detach().cpu().numpy() if hasattr(v, "detach") else v) for k, v in frame.items()}
+
+    def _predict_action_chunk(self, observation_t: TimedObservation) -> list[TimedAction]:
+        with self._predict_lock:
+            return self._predict_locked(observation_t)
+
+    def _predict_locked(self, observation_t: TimedObservation) -> list[TimedAction]:
+        frozen = self.frozen
+        raw = observation_t.get_observation()
+        t0 = time.perf_counter()
+        # The stock client sends task "" when none is configured; SmolVLA then gets the policy's own task.
+        task = raw.get("task") if isinstance(raw.get("task"), str) and raw.get("task").strip() else frozen.task
+        if raw.get("qgf.noise_seed") is not None:  # a qgf client starting an episode: reproducible noise
+            self.generator.manual_seed(int(raw["qgf.noise_seed"]))
+        batch = frozen.batch_from_observations(self._policy_observation(raw), task)
+        guided = self.critic is not None and self.guidance is not None
+        n_cand = self.guidance.best_of_n if guided and self.guidance.selects else 1
+        noise = frozen.make_noise(n_cand, self.generator)
+        _sync(frozen.device)
+        t1 = time.perf_counter()
+        if self.critic is not None:
+            self.critic.seconds = 0.0
+        result = frozen.predict_chunk(batch, noise=noise, guidance=self.guidance, critic=self.critic)
+        _sync(frozen.device)
+        t2 = time.perf_counter()
+        n = self.actions_per_chunk
+        actions = frozen.unnormalize_actions(result.chunk).detach().cpu()[0, :n]
+        chunk = result.chunk.detach().cpu()[0, :n]
+        self.last_processed_obs = observation_t
+        timed = self._time_action_chunk(observation_t.get_timestamp(), list(actions), observation_t.get_timestep())
+        diagnostics = chunk_diagnostics(result.diagnostics)
+        for action, normalized in zip(timed, chunk):
+            action.qgf_chunk = normalized  # extra attribute: ignored by lerobot's client, recorded by ours
+        t3 = time.perf_counter()
+        guidance_s = self.critic.seconds if self.critic is not None else 0.0
+        timing = {
+            "total_ms": 1000 * (t3 - t0),
+            "preprocess_ms": 1000 * (t1 - t0),
+            "sample_ms": 1000 * (t2 - t1),
+            "policy_ms": 1000 * (t2 - t1 - guidance_s),
+            "guidance_ms": 1000 * guidance_s,
+            "postprocess_ms": 1000 * (t3 - t2),
+        }
+        timed[0].qgf_diagnostics = {**diagnostics, **timing}
+        self.chunk_log.chunk({"time": time.time(), "timestep": observation_t.get_timestep(), "actions": n, **timing, **diagnostics})
+        if self.log_every and self.chunk_log.chunks % self.log_every == 0:
+            self.say(self.chunk_log.summary(window=self.log_every))
+        return timed
+
+
+# ---------------------------------------------------------------------------------------------------
+# Starting and stopping
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunningServer:
+    servicer: QGFPolicyServer
+    grpc_server: grpc.Server
+    host: str
+    port: int  # the bound port (the real one when 0 was asked for)
+    log_path: Path | None
+    warning: str | None  # the non-loopback warning, when one applies
+
+    @property
+    def address(self) -> str:
+        return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
+
+    def stop(self, grace: float = 2.0) -> None:
+        """Finish in-flight calls (up to `grace` s), then close the log."""
+        self.servicer.stop()
+        self.grpc_server.stop(grace).wait()
+        self.servicer.chunk_log.event("stopped", chunks=self.servicer.chunk_log.chunks, rejected=self.servicer.chunk_log.rejected)
+        self.servicer.chunk_log.close()
+
+
+def _policy_spec(config: ServeConfig, critic_dir: Path | None) -> str | None:
+    """--policy, else the policy recorded in the critic, else None (the shipped policy)."""
+    if config.policy is not None or critic_dir is None:
+        return config.policy
+    from qgf_core.critic import read_critic_config
+
+    ident = read_critic_config(critic_dir).get("policy") or {}
+    path = ident.get("path")
+    if not path or not Path(path).expanduser().exists():
+        raise QGFError(
+            f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
+            "pass --policy with that checkpoint directory (its fingerprint is checked)."
+        )
+    return path
+
+
+def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen=None) -> RunningServer:
+    """Load policy and critic, bind, start serving in gRPC's threads; returns at once.
+
+    `frozen` lets a caller (tests, benchmarks) pass an already-loaded FrozenPolicy.
+    """
+    from qgf_core.paths import resolve_critic
+
+    warning = check_bind_address(config.host, config.allow_remote)
+    critic_dir = resolve_critic(config.critic, config.data_dir) if config.critic is not None else None
+    if frozen is None:
+        from qgf_core.policy import load_policy
+
+        frozen = load_policy(_policy_spec(config, critic_dir), device=config.device)
+    critic = None
+    if critic_dir is not None:
+        from qgf_core.critic import load_critic
+
+        critic = load_critic(critic_dir, policy=frozen.identity, token_form=frozen.token_form, device=frozen.device)
+    log_path = config.log_path or default_log_path(config.data_dir, critic_dir)
+    chunk_log = ChunkLog(log_path)
+    servicer = QGFPolicyServer(
+        frozen,
+        critic,
+        config.guidance if critic is not None else None,
+        fps=config.fps,
+        obs_queue_timeout=config.obs_queue_timeout,
+        noise_seed=config.noise_seed,
+        chunk_log=chunk_log,
+        log_every=config.log_every,
+        say=say,
+        critic_dir=critic_dir,
+    )
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=config.max_workers),
+        options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES), ("grpc.max_send_message_length", MAX_MESSAGE_BYTES)],
+    )
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
+    host = config.host
+    target = f"[{host}]:{config.port}" if ":" in host else f"{host}:{config.port}"
+    try:
+        port = server.add_insecure_port(target)
+    except RuntimeError:
+        port = 0
+    if port == 0:
+        chunk_log.close()
+        raise QGFError(f"Could not bind {target} (port in use or address not on this machine); pick another --port or --host.")
+    server.start()
+    chunk_log.event(
+        "started",
+        address=target if config.port else f"{host}:{port}",
+        policy=frozen.identity,
+        critic=str(critic_dir) if critic_dir else None,
+        guidance=config.guidance.to_dict() if critic is not None else None,
+        device=str(frozen.device),
+    )
+    return RunningServer(servicer, server, host, port, log_path, warning)
