@@ -111,6 +111,21 @@ def test_success_when_released_in_the_box(env, lying):
     assert terminated and not truncated
 
 
+def test_a_tall_bottle_standing_in_the_box_counts():
+    from qgf_core.sim import BottleToBoxEnv
+
+    env = BottleToBoxEnv(SimConfig(image_size=8, cameras=("body",), bottle_height=0.2))  # taller than the walls x 2
+    try:
+        env.reset(seed=0)
+        env.set_bottle_pose(env.box_position() + [0, 0, 0.01 + 0.1 + 0.001])
+        assert env.bottle_in_box()
+        # The same bottle lying at rim height over the box is not in it.
+        env.set_bottle_pose(env.box_position() + [0, 0, 0.1 + 0.03 + 0.001], [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
+        assert not env.bottle_in_box()
+    finally:
+        env.close()
+
+
 def test_no_success_beside_the_box(env):
     env.reset(seed=2)
     for _ in range(5):

@@ -32,7 +32,8 @@ class SimConfig:
     bottle_size_jitter: float = 0.0  # bottle radius and height are scaled by 1 +- this, drawn per episode
     bottle_mass_kg: float = 0.3  # mass of the (full) water bottle
     gripper_force_n: float = 20.0  # force limit of the gripper actuator (N)
-    shadows: bool = False  # render shadows (about 10x slower on a CPU renderer; off keeps recording real-time)
+    shadows: bool = False  # render shadows (several times slower on a CPU renderer; off keeps recording real-time)
+    msaa_samples: int = 0  # multisample anti-aliasing samples per pixel (4 is smoother but renders ~2.5x slower on CPU)
     distractor_xy: tuple[float, float] = (0.30, 0.02)  # nominal position of the tape measure (m), jittered +-2 cm
 
     def __post_init__(self) -> None:

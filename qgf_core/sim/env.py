@@ -206,9 +206,13 @@ class BottleToBoxEnv(gym.Env):
         return self._observation(), (1.0 if success else 0.0), terminated, truncated, self._info(is_success=success)
 
     def bottle_in_box(self) -> bool:
-        """The bottle's centre is inside the box's inner footprint and below its rim."""
+        """The bottle's centre is over the box's inner footprint and its lowest point is down in the box
+        (upright, on its side or leaning; not lying across the rim)."""
         offset = self.bottle_position() - self.data.xpos[self._box_body]
-        return bool(np.all(np.abs(offset[:2]) < BOX_INNER_HALF_M) and 0.0 < offset[2] < BOX_WALL_HEIGHT_M)
+        r, hh = self.model.geom_size[self._bottle_geoms[0], :2]
+        axis_z = abs(self.data.xmat[self._bottle_body][8])  # z component of the bottle's axis
+        lowest = offset[2] - axis_z * hh - np.sqrt(max(0.0, 1.0 - axis_z**2)) * r
+        return bool(np.all(np.abs(offset[:2]) < BOX_INNER_HALF_M) and -0.01 < lowest < BOX_WALL_HEIGHT_M - 0.03)
 
     def bottle_released(self) -> bool:
         """The gripper was commanded open and no finger touches the bottle."""

@@ -161,7 +161,7 @@ def build_scene_xml(config: SimConfig) -> str:
   <option timestep="{dt:.6f}" integrator="implicitfast" cone="elliptic" impratio="5"/>
   <visual>
     <global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/>
-    <quality shadowsize="{2048 if config.shadows else 0}" offsamples="4"/>
+    <quality shadowsize="{2048 if config.shadows else 0}" offsamples="{config.msaa_samples}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
   </visual>
   <default>
