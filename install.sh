@@ -10,7 +10,9 @@ cd "$(dirname "$0")"
 say() { printf '\033[1m[install]\033[0m %s\n' "$*"; }
 
 # 1. System libraries for offscreen rendering (EGL through Mesa; OSMesa as fallback).
-DEB_PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6"
+# ffmpeg: the shared libraries torchcodec (lerobot's video decoder) loads; without them lerobot prints a
+# long traceback and falls back to PyAV.
+DEB_PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 ffmpeg"
 missing=""
 if command -v dpkg-query >/dev/null 2>&1; then
   for p in $DEB_PKGS; do

@@ -38,7 +38,7 @@ class TrainConfig:
     seed: int = 0  # torch seed for init, data order and flow noise
     num_workers: int = 0  # DataLoader workers (0: in-process; the two cores are busy with the model)
     log_every: int = 50  # steps between progress-bar loss updates
-    threads: int = 2  # torch CPU threads
+    threads: int = 1  # torch CPU threads (1 is fastest when anything else shares the two cores)
 
 
 @dataclass

@@ -30,6 +30,47 @@ def demo_stats(dataset, std_floor: float) -> dict:
     return stats
 
 
+class DemoWindows:
+    """(observation, next 50 actions) training windows, decoded once into memory.
+
+    Same items as `LeRobotDataset(..., delta_timestamps={"action": [i/fps for i in range(50)]})`
+    (the last action repeated past the episode end, `action_is_pad` set there), but decoding every
+    image per item costs about 0.1 s on this CPU, which would dominate a 0.15 s training step.
+    """
+
+    def __init__(self, dataset, chunk: int = CHUNK):
+        import torch
+
+        cols = dataset.hf_dataset.with_format("torch")[:]
+        self.images = {k: cols[k] for k in cols if k.startswith("observation.images.")}  # uint8 (N,3,H,W)
+        self.state, self.action = cols["observation.state"], cols["action"]
+        episode = cols["episode_index"]
+        n = len(episode)
+        # last frame of each frame's episode, so windows never cross into the next episode
+        ends = torch.zeros(n, dtype=torch.long)
+        for e in torch.unique(episode):
+            idx = torch.nonzero(episode == e).flatten()
+            ends[idx] = idx.max()
+        offsets = torch.arange(chunk)
+        raw = torch.arange(n)[:, None] + offsets[None, :]
+        self.window = torch.minimum(raw, ends[:, None])  # (N, chunk) frame indices, clamped at episode end
+        self.is_pad = raw > ends[:, None]
+        from qgf_core.sim.configuration_sim import TASK
+
+        self.task = TASK  # the demonstrations have one task
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def __getitem__(self, i: int) -> dict:
+        item = {k: v[i].float() / 255.0 for k, v in self.images.items()}
+        item["observation.state"] = self.state[i]
+        item["action"] = self.action[self.window[i]]
+        item["action_is_pad"] = self.is_pad[i]
+        item["task"] = self.task
+        return item
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
@@ -48,9 +89,8 @@ def train_base_policy(demos_dir: Path, out_dir: Path, model_cfg: ModelConfig, cf
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     demos_dir = Path(demos_dir)
-    meta_fps = 15
-    dataset = LeRobotDataset(f"local/{demos_dir.name}", root=demos_dir,
-                             delta_timestamps={"action": [i / meta_fps for i in range(CHUNK)]})
+    dataset = LeRobotDataset(f"local/{demos_dir.name}", root=demos_dir)
+    windows = DemoWindows(dataset)
     stats = demo_stats(dataset, cfg.std_floor)
     policy, preprocessor, postprocessor = make_tiny_smolvla(
         image_size=model_cfg.image_size, patch_size=model_cfg.patch_size,
@@ -62,7 +102,7 @@ def train_base_policy(demos_dir: Path, out_dir: Path, model_cfg: ModelConfig, cf
     n_params = sum(p.numel() for p in policy.parameters())
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
+    loader = torch.utils.data.DataLoader(windows, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                          generator=generator, num_workers=cfg.num_workers)
     policy.train()
     step, t0, losses, curve = 0, time.time(), [], []
