@@ -78,7 +78,11 @@ _register()
 
 def main() -> None:
     """Console entry point: known errors become one red sentence and exit code 2."""
+    import os
+
     debug = "--debug" in sys.argv
+    # lerobot saves episodes through `datasets`, whose per-episode "Map" bars would bury our progress bars.
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
     try:
         app()
     except KeyboardInterrupt:
