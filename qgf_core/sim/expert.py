@@ -23,13 +23,13 @@ from qgf_core.sim.scene import HOME_QPOS
 class ExpertConfig:
     """Speeds, heights and gains of the scripted expert."""
 
-    speed_m_s: float = 0.30  # Cartesian speed of the grip target between waypoints
-    descend_speed_m_s: float = 0.15  # slower speed on the way down around the bottle and into the box
+    speed_m_s: float = 0.15  # Cartesian speed of the grip target between waypoints
+    descend_speed_m_s: float = 0.08  # slower speed on the way down around the bottle and into the box
     approach_height_m: float = 0.10  # height above the grasp point where the descent starts
     grasp_below_top_m: float = 0.05  # grip site this far below the bottle top (fingers cover the upper part)
     carry_height_m: float = 0.30  # grip site height while carrying (bottle bottom clears the box rim)
     drop_height_m: float = 0.02  # bottle bottom this far above the box floor when the gripper opens
-    close_steps: int = 5  # control steps holding still while the gripper closes or opens
+    close_steps: int = 8  # control steps holding still while the gripper closes or opens
     reach_tolerance_m: float = 0.012  # measured grip site this close to the waypoint counts as reached
     damping: float = 0.05  # damped least squares lambda
     orientation_weight: float = 0.5  # weight of the gripper-points-down error against the position error (m per rad)
