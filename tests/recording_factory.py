@@ -84,3 +84,25 @@ def make_recording(
         if outcome is not None:
             set_label(root, e, outcome, "simulator")
     return root
+
+
+# A tiny policy whose statistics are not the identity, so tests can tell normalized from raw values.
+STATE_MEAN, STATE_STD = 10.0, 2.0
+ACTION_MEAN, ACTION_STD = 5.0, 4.0
+
+
+def stats_policy_dir(base: str | Path) -> Path:
+    """Build (once per pytest session: `base` is the session's basetemp) a tiny SmolVLA with known statistics."""
+    import torch
+
+    from qgf_core.policy import build_tiny_policy
+
+    torch.set_num_threads(1)
+    out = Path(base) / "stats_policy" / "tiny_stats_smolvla"
+    if not (out / "model.safetensors").is_file():
+        stats = {
+            "observation.state": {"mean": [STATE_MEAN] * 8, "std": [STATE_STD] * 8},
+            "action": {"mean": [ACTION_MEAN] * 8, "std": [ACTION_STD] * 8},
+        }
+        build_tiny_policy(out, dataset_stats=stats, seed=1)
+    return out
