@@ -276,6 +276,20 @@ def test_backend_is_chosen_automatically_and_falls_back_to_osmesa():
     assert backend == "osmesa" and std > 0
 
 
+def test_broken_rendering_is_one_clear_error():
+    import subprocess
+    import sys
+
+    code = (
+        "from qgf_core.errors import QGFError\nfrom qgf_core.sim import BottleToBoxEnv, SimConfig\n"
+        "try:\n    BottleToBoxEnv(SimConfig(image_size=8)).reset(seed=0)\nexcept QGFError as e:\n    print(e)"
+    )
+    env = dict(os.environ, MUJOCO_GL="egl", __EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent/egl_vendor.json")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "Offscreen rendering failed (MUJOCO_GL=egl" in out.stdout and "libosmesa6" in out.stdout
+
+
 def test_cli_snapshot_writes_one_png_per_camera(tmp_path):
     from PIL import Image
     from typer.testing import CliRunner

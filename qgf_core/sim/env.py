@@ -39,6 +39,22 @@ REST_SPEED_M_S = 0.05  # the bottle "rests" when its centre moves slower than th
 DISTRACTOR_JITTER_M = 0.02  # placement variation of the tape measure
 
 
+def _make_renderer(model, size: int):
+    """A mujoco.Renderer, or one sentence saying how to get offscreen rendering to work."""
+    import os
+
+    try:
+        return mujoco.Renderer(model, height=size, width=size)
+    except Exception as exc:  # noqa: BLE001 - GL platform errors come in several types
+        from qgf_core.errors import QGFError
+
+        backend = os.environ.get("MUJOCO_GL", "unset")
+        raise QGFError(
+            f"Offscreen rendering failed (MUJOCO_GL={backend}: {exc}); install libegl1 libegl-mesa0 libgl1-mesa-dri "
+            "libopengl0 (EGL) or libosmesa6 (OSMesa), import qgf_core.sim before mujoco, and check with `qgf doctor`."
+        ) from exc
+
+
 @dataclass
 class Physics:
     """The compiled model and its state, for tests and the scripted expert."""
@@ -239,7 +255,7 @@ class BottleToBoxEnv(gym.Env):
         """One uint8 (H, W, 3) image per configured camera."""
         if self._renderer is None:
             size = self.config.image_size
-            self._renderer = mujoco.Renderer(self.model, height=size, width=size)
+            self._renderer = _make_renderer(self.model, size)
             flags = self._renderer.scene.flags
             flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.config.shadows)
             flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -265,7 +281,7 @@ class BottleToBoxEnv(gym.Env):
         """The body camera image (gym's rgb_array render mode)."""
         size = self.config.image_size
         if self._renderer is None or "body" not in self.config.cameras:
-            renderer = mujoco.Renderer(self.model, height=size, width=size)
+            renderer = _make_renderer(self.model, size)
             renderer.update_scene(self.data, camera="body")
             image = renderer.render()
             renderer.close()
