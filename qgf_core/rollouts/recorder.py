@@ -64,7 +64,7 @@ class Embodiment(Protocol):
     def reset(self, seed: int) -> dict[str, Any]: ...  # policy-keyed observation of the new episode
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], str | None]: ...  # next observation, outcome if decided
     def clock(self) -> float: ...  # seconds on the episode's clock (sim time or wall time)
-    def stop_requested(self) -> bool: ...  # the operator ended the episode early
+    def stop_requested(self, elapsed_s: float) -> bool: ...  # the operator ended the episode early
     def final_outcome(self, outcome: str | None, steps: int) -> tuple[str, str]: ...  # (outcome, label source)
 
 
@@ -113,7 +113,7 @@ class SimEmbodiment:
     def clock(self) -> float:
         return self.env.steps / self.fps  # the first step is the first motion
 
-    def stop_requested(self) -> bool:
+    def stop_requested(self, elapsed_s: float) -> bool:
         return False
 
     def final_outcome(self, outcome: str | None, steps: int) -> tuple[str, str]:
@@ -156,7 +156,7 @@ def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: in
         if elapsed >= config.timeout_s:
             outcome = "timeout"
             break
-        if embodiment.stop_requested():
+        if embodiment.stop_requested(elapsed):
             break
     result.steps = frame
     result.duration_s = float(elapsed)
@@ -364,6 +364,7 @@ class RecordRequest:
     video: bool | None = None  # cameras as videos (None: images in sim, videos on a robot)
     outcome_from: list[str] | None = None  # robot: scripted operator answers (tests, unattended runs)
     prompt: Callable[[str], str] | None = None  # robot: how the operator is asked (default: the terminal)
+    operator_stop: Callable[[int, float], bool] | None = None  # robot: scripted "end this episode now" (episode, s since first motion)
 
 
 def _scripted_prompt(answers: list[str]) -> Callable[[str], str]:
@@ -432,7 +433,8 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
         prompt = request.prompt or (_scripted_prompt(request.outcome_from) if request.outcome_from else _terminal_prompt)
         robot.connect()
         embodiment = RobotEmbodiment(robot, state_names, action_names, list(cameras), fps=FPS, prompt=prompt,
-                                     keyboard=request.outcome_from is None and request.prompt is None)
+                                     keyboard=request.outcome_from is None and request.prompt is None,
+                                     stop=request.operator_stop)
         return embodiment, features, robot.name
 
     from qgf_core.sim import BottleToBoxEnv, SimConfig

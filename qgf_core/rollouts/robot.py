@@ -113,16 +113,18 @@ class RobotEmbodiment:
     label_source = "operator"
 
     def __init__(self, robot, state_names: list[str], action_names: list[str], cameras: list[str], *,
-                 fps: int, prompt: Prompt, keyboard: bool = True):
+                 fps: int, prompt: Prompt, keyboard: bool = True,
+                 stop: Callable[[int, float], bool] | None = None):
         self.robot = robot
         self.state_names = state_names
         self.action_names = action_names
         self.cameras = cameras
         self.fps = fps
         self.prompt = prompt
+        self.stop = stop  # scripted operator: (episode index, s since first motion) -> end now
         self.episode_index = 0
         self._start = time.perf_counter()
-        self._next_tick = 0.0
+        self._last_send: float | None = None
         self._listener, self._events = (None, {"exit_early": False})
         if keyboard:
             with contextlib.suppress(Exception):  # no display / no tty: episodes end by the clock or the policy
@@ -145,21 +147,24 @@ class RobotEmbodiment:
             self.prompt(f"Episode {self.episode_index}: reset the scene, then press Enter to start")
         self._events["exit_early"] = False
         self._start = time.perf_counter()
-        self._next_tick = self._start
+        self._last_send = None
         return self._observation()
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], str | None]:
         from lerobot.utils.robot_utils import precise_sleep
 
+        if self._last_send is not None:  # at most fps actions per second; a slow chunk is not caught up in a burst
+            precise_sleep(self._last_send + 1.0 / self.fps - time.perf_counter())
+        self._last_send = time.perf_counter()
         self.robot.send_action({name: float(action[i]) for i, name in enumerate(self.action_names)})
-        self._next_tick += 1.0 / self.fps  # hold the control rate in wall time
-        precise_sleep(self._next_tick - time.perf_counter())
         return self._observation(), None
 
     def clock(self) -> float:
         return time.perf_counter() - self._start
 
-    def stop_requested(self) -> bool:
+    def stop_requested(self, elapsed_s: float) -> bool:
+        if self.stop is not None and self.stop(self.episode_index, elapsed_s):
+            return True
         return bool(self._events.get("exit_early"))
 
     def final_outcome(self, outcome: str | None, steps: int) -> tuple[str, str]:
