@@ -197,20 +197,29 @@ class SamplingRun:
             self.correction_norm.append(torch.zeros(n_rows, device=v_t.device))
             return v_t
 
-        state, tokens = self.by_row(self.state), self.by_row(self.tokens())
+        # The critic runs on the guided rows only (unguided reference rows need no gradient).
+        guided = self.guide_rows.nonzero()[:, 0]
+        obs = guided if self.rows is None else self.rows.index_select(0, guided)
+        state, tokens = self.state.index_select(0, obs), self.tokens().index_select(0, obs)
+        x_g, v_g, t_g = x_t.index_select(0, guided), v_t.index_select(0, guided), t.index_select(0, guided)
         with torch.enable_grad():  # lerobot samples under no_grad; the gradient is wrt a_hat only
-            a_hat = clean_action_estimate(x_t, v_t, t, self.action_dim).detach().requires_grad_(True)
+            a_hat = clean_action_estimate(x_g, v_g, t_g, self.action_dim).detach().requires_grad_(True)
             q = as_members(self.critic(state, tokens, a_hat)).float()
             (g,) = torch.autograd.grad(aggregate(q, cfg).sum(), a_hat)
         g, norm, fired = clip_per_sample(g.detach(), cfg.clip_norm)
         m = gate_factor(q.detach(), cfg)
-        correction = (m * self.guide_rows.to(m.dtype)).view(-1, 1, 1) * g / cfg.beta
-        self.grad_norm.append(norm)
-        self.clipped.append(fired & self.guide_rows)
-        self.gate_m.append(m)
-        self.correction_norm.append(correction.flatten(1).norm(dim=1))
+        correction = m.view(-1, 1, 1) * g / cfg.beta
+
+        def full(values: Tensor, fill) -> Tensor:  # per guided row -> per row
+            out = torch.full((n_rows, *values.shape[1:]), fill, dtype=values.dtype, device=values.device)
+            return out.index_copy(0, guided, values)
+
+        self.grad_norm.append(full(norm, float("nan")))
+        self.clipped.append(full(fired, False))
+        self.gate_m.append(full(m, 1.0))
+        self.correction_norm.append(full(correction.flatten(1).norm(dim=1), 0.0))
         v = v_t.clone()
-        v[..., : self.action_dim] = v_t[..., : self.action_dim] - correction.to(v_t.dtype)
+        v[guided, :, : self.action_dim] = v_g[..., : self.action_dim] - correction.to(v_t.dtype)
         return v
 
 

@@ -14,11 +14,10 @@ Sizes: visual tokens per camera = (image_size / patch_size)^2 / scale_factor^2, 
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -42,7 +41,7 @@ SPECIAL_TOKENS = {
 _SIZE_FREE_FILES = ("tokenizer.json", "tokenizer_config.json", "processor_config.json", "chat_template.jinja")
 
 
-@dataclass
+@dataclass(frozen=True)
 class VLMSizes:
     """Architecture of the SmolVLM backbone written to `<dir>/config.json`."""
 
@@ -244,6 +243,16 @@ def smolvla_config(
     )
 
 
+_VLM_DIRS: dict[VLMSizes, Path] = {}
+
+
+def _vlm_dir_for(sizes: VLMSizes) -> Path:
+    """One temporary VLM directory per size set and process (the tokenizer step reads it by name)."""
+    if sizes not in _VLM_DIRS or not (_VLM_DIRS[sizes] / "config.json").is_file():
+        _VLM_DIRS[sizes] = write_vlm_dir(Path(tempfile.mkdtemp(prefix="qgf_vlm_")) / TINY_VLM_DIRNAME, sizes)
+    return _VLM_DIRS[sizes]
+
+
 def make_smolvla(
     sizes: VLMSizes,
     *,
@@ -258,14 +267,14 @@ def make_smolvla(
 ):
     """An untrained SmolVLA (random weights, seeded) with its lerobot pre/post processors, in memory.
 
-    The VLM directory is written to a fresh temporary directory (kept for the process's life: the
-    processor's tokenizer is already loaded from it, `save_policy` copies it into the checkpoint).
+    The VLM directory is written to a temporary directory (one per size set and process, kept for
+    the process's life: `save_policy` copies it into the checkpoint).
     """
     import torch
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-    vlm_dir = write_vlm_dir(Path(tempfile.mkdtemp(prefix="qgf_vlm_")) / TINY_VLM_DIRNAME, sizes)
+    vlm_dir = _vlm_dir_for(sizes)
     cfg = smolvla_config(
         vlm_dir, sizes, cameras=cameras, state_dim=state_dim, action_dim=action_dim,
         expert_width_multiplier=expert_width_multiplier, num_steps=num_steps, device=device,
@@ -405,7 +414,3 @@ def build_tiny_policy(
         num_steps=num_steps, dataset_stats=dataset_stats, seed=seed,
     )
     return save_policy(policy, pre, post, out_dir)
-
-
-def sizes_as_dict(sizes: VLMSizes) -> dict:
-    return json.loads(json.dumps(asdict(sizes)))

@@ -1,0 +1,159 @@
+"""Chunk latency of the QGF guided sampler vs plain SmolVLA, side by side in one run.
+
+Two policies: the tiny offline SmolVLA (64 px, ~0.4 M parameters) and the full smolvla_base
+architecture built offline with random weights (SmolVLM2-500M sizes, 512 px, ~450 M parameters; skip
+it with --skip-full). The critic is the project's `ChunkCritic` at the paper's size (Transformer, 3
+layers, width 256, 4 heads over 1 state + 128 visual + 50 action tokens), random weights, eval mode.
+
+Conditions, timed in interleaved rounds (so drifting machine load hits all of them alike):
+  unguided        plain SmolVLA (no critic)
+  guided          the paper's configuration (beta 2, clip 1, every step), diagnose_unguided off
+  guided+diag     the same plus the unguided reference row for q_unguided (GuidanceConfig's default)
+  best-of-4       V-GPS: 4 plain candidates in one batched pass, the critic picks one
+
+Prints a table and the guided/unguided ratios (median of per-condition times); writes
+benchmarks/results/guidance.json.
+
+    .venv/bin/python benchmarks/bench_guidance.py                # tiny + full (~ a few minutes on 2 CPU cores)
+    .venv/bin/python benchmarks/bench_guidance.py --skip-full    # tiny only (~ 1 minute)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def import_seconds(module: str) -> float:
+    """Wall time of importing `module` in a fresh interpreter."""
+    code = f"import time; t = time.perf_counter(); import {module}; print(time.perf_counter() - t)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def observations(policy, rng, batch_size: int):
+    import numpy as np
+
+    size = policy.policy.config.resize_imgs_with_padding[0]
+    return [
+        {**{k: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for k in policy.camera_keys},
+         "observation.state": rng.normal(size=policy.state_dim).astype(np.float32)}
+        for _ in range(batch_size)
+    ]
+
+
+def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> dict:
+    import numpy as np
+    import torch
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+    from qgf_core.critic.modeling_critic import build_critic
+    from qgf_core.guidance import GuidanceConfig
+
+    torch.manual_seed(seed)
+    critic = build_critic(CriticConfig(), policy.state_dim, policy.token_shape, policy.action_dim, policy.chunk_size).eval()
+    batch = policy.batch_from_observations(observations(policy, np.random.default_rng(seed), 1))
+    gen = torch.Generator().manual_seed(seed)
+    conditions = {
+        "unguided": (None, None, 1),
+        "guided": (GuidanceConfig(beta=2.0, diagnose_unguided=False), critic, 1),
+        "guided+diag": (GuidanceConfig(beta=2.0), critic, 1),
+        "best-of-4": (GuidanceConfig(beta=float("inf"), best_of_n=4, best_of_n_guided=False), critic, 4),
+    }
+    times: dict[str, list[float]] = {name: [] for name in conditions}
+    for round_ in range(warmup + reps):
+        for name, (cfg, crit, n) in conditions.items():
+            noise = policy.make_noise(n, gen)
+            t = time.perf_counter()
+            policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=crit)
+            dt = time.perf_counter() - t
+            if round_ >= warmup:
+                times[name].append(dt)
+        print(f"  {label}: round {round_ + 1}/{warmup + reps} " + " ".join(f"{k}={v[-1] * 1e3:.0f}ms" for k, v in times.items() if v), flush=True)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "policy": label,
+        "parameters": sum(p.numel() for p in policy.policy.parameters()),
+        "critic_parameters": sum(p.numel() for p in critic.parameters()),
+        "token_shape": list(policy.token_shape),
+        "num_steps": policy.num_steps,
+        "reps": reps,
+        "median_s": med,
+        "all_s": times,
+        "ratio_guided_vs_unguided": med["guided"] / med["unguided"],
+        "ratio_guided_diag_vs_unguided": med["guided+diag"] / med["unguided"],
+        "ratio_best_of_4_vs_unguided": med["best-of-4"] / med["unguided"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-full", action="store_true", help="skip the full smolvla_base architecture (~450 M parameters)")
+    ap.add_argument("--reps-tiny", type=int, default=10, help="timed rounds for the tiny policy")
+    ap.add_argument("--reps-full", type=int, default=2, help="timed rounds for the full architecture (~5-10 s per chunk on CPU)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: no oversubscription on a shared machine)")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "guidance.json")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    result = {
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads,
+                    "torch": torch.__version__, "load_average_start": os.getloadavg()},
+        "import_s": {
+            "qgf_core.policy (lazy API)": import_seconds("qgf_core.policy"),
+            "qgf_core.policy.frozen (torch + lerobot smolvla)": import_seconds("qgf_core.policy.frozen"),
+        },
+        "policies": [],
+    }
+    print(f"import times: {result['import_s']}")
+
+    from qgf_core.policy import FrozenPolicy, build_tiny_policy, load_policy, make_smolvla
+    from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        path = build_tiny_policy(Path(tmp) / "tiny", seed=0)
+        t_build = time.perf_counter() - t
+        t = time.perf_counter()
+        tiny = load_policy(path, device="cpu")
+        t_load = time.perf_counter() - t
+    result["tiny_build_s"], result["tiny_load_s"] = t_build, t_load
+    result["policies"].append(bench_policy("tiny", tiny, args.reps_tiny, warmup=2))
+
+    if not args.skip_full:
+        t = time.perf_counter()
+        full = FrozenPolicy(*make_smolvla(SMOLVLA_BASE_SIZES, expert_width_multiplier=0.75, seed=0), device="cpu")
+        result["full_build_s"] = time.perf_counter() - t
+        result["policies"].append(bench_policy("smolvla_base-architecture (random weights)", full, args.reps_full, warmup=1))
+    result["machine"]["load_average_end"] = os.getloadavg()
+
+    print()
+    print(f"{'policy':<44} {'params':>9} {'unguided':>10} {'guided':>10} {'g+diag':>10} {'best-of-4':>10} {'guided/ung':>10} {'g+diag/ung':>10}")
+    for r in result["policies"]:
+        m = r["median_s"]
+        print(f"{r['policy']:<44} {r['parameters'] / 1e6:>8.1f}M {m['unguided'] * 1e3:>8.0f}ms {m['guided'] * 1e3:>8.0f}ms "
+              f"{m['guided+diag'] * 1e3:>8.0f}ms {m['best-of-4'] * 1e3:>8.0f}ms {r['ratio_guided_vs_unguided']:>10.3f} "
+              f"{r['ratio_guided_diag_vs_unguided']:>10.3f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = args.out.with_suffix(".json.tmp")
+    tmp_out.write_text(json.dumps(result, indent=2))
+    os.replace(tmp_out, args.out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
