@@ -321,3 +321,17 @@ def test_serve_process_stops_cleanly_on_signal(sig, tiny_policy_dir, critic_dir,
     records = log_lines(log)
     assert [r["event"] for r in records][-1] == "stopped" and records[-1]["chunks"] == 1
     assert not (tmp_path / "logs").exists()  # lerobot's per-import log file is not dropped into the cwd
+
+
+def test_chunk_log_lines_and_summary(tmp_path):
+    from qgf_core.serve.chunk_log import ChunkLog
+
+    log = ChunkLog(tmp_path / "s.jsonl")
+    for i, ms in enumerate([10.0, 20.0, 30.0, 40.0]):
+        log.chunk({"total_ms": ms, "policy_ms": ms - 5, "guidance_ms": 5.0, "q_unguided": 0.1 * i, "q_guided": 0.1 * i + 0.2, "beta": float("inf")})
+    log.reject("bad camera", "ipv4:127.0.0.1:1")
+    line = log.summary()
+    assert line.startswith("chunks 4 |") and "p50 25 ms" in line and "guidance 5" in line and "Q 0.150 -> 0.350" in line and "rejected 1" in line
+    log.close()
+    records = log_lines(tmp_path / "s.jsonl")
+    assert [r["event"] for r in records] == ["chunk"] * 4 + ["rejected"] and records[0]["beta"] == "inf"

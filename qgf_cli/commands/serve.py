@@ -71,7 +71,7 @@ def command(
     from qgf_core.guidance import GuidanceConfig
     from qgf_core.serve import SERVED_POLICY, ServeConfig
 
-    console = Console(stderr=True, highlight=False)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)  # one line per message, even in a pipe
     guidance = GuidanceConfig(
         beta=beta,
         clip_norm=clip_norm if clip_norm > 0 and math.isfinite(clip_norm) else None,
@@ -108,7 +108,8 @@ def command(
     else:
         what += " unguided (--no-critic)"
     console.print(f"Serving {escape(what)}")
-    console.print(f"Listening on {running.address}; chunk log {running.log_path}")
+    console.print(f"Listening on {running.address}")
+    console.print(f"Chunk log: {running.log_path}")
     console.print(
         f"Robot side: python -m lerobot.async_inference.robot_client --server_address={running.address} --policy_type=smolvla "
         f"--pretrained_name_or_path={SERVED_POLICY} --actions_per_chunk=50 --robot.type=..."

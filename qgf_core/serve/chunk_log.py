@@ -52,10 +52,12 @@ class ChunkLog:
         self.guidance_ms: list[float] = []
         self.q_unguided: list[float] = []
         self.q_guided: list[float] = []
+        self.finished: list[float] = []  # perf_counter() when each chunk was done
 
     def chunk(self, record: dict) -> None:
         with self._lock:
             self.chunks += 1
+            self.finished.append(time.perf_counter())
             self.total_ms.append(record["total_ms"])
             self.policy_ms.append(record["policy_ms"])
             self.guidance_ms.append(record["guidance_ms"])
@@ -80,13 +82,15 @@ class ChunkLog:
             self._file.flush()
 
     def summary(self, window: int | None = None) -> str:
-        """"chunks 20 | 9.8 chunk/s | latency p50 41 ms p95 55 ms (policy 30, guidance 11) | Q 0.41 -> 0.58 | rejected 1"."""
+        """E.g. "chunks 20 | 9.8 chunk/s | latency p50 41 ms p95 55 ms (policy 30, guidance 11) | Q 0.41 -> 0.58 | rejected 1"."""
         with self._lock:
             total = self.total_ms[-window:] if window else self.total_ms
             pol = self.policy_ms[-window:] if window else self.policy_ms
             gui = self.guidance_ms[-window:] if window else self.guidance_ms
-            elapsed = time.perf_counter() - self.started
-            parts = [f"chunks {self.chunks}", f"{self.chunks / elapsed:.1f} chunk/s" if elapsed > 0 else ""]
+            # Rate while serving: chunks per second between the window's first and last chunk.
+            done = self.finished[-(window + 1):] if window else self.finished
+            span = done[-1] - done[0] if len(done) > 1 else 0.0
+            parts = [f"chunks {self.chunks}", f"{(len(done) - 1) / span:.2f} chunk/s" if span > 0 else ""]
             if total:
                 parts.append(
                     f"latency p50 {_percentile(total, 0.5):.0f} ms p95 {_percentile(total, 0.95):.0f} ms "

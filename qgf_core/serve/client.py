@@ -6,8 +6,8 @@ SendObservations (must_go) then GetActions. So an episode recorded through it is
 served path. The simulator's policy-keyed observation is turned into a robot's raw dict (one float
 per state name, one image per camera) and announced with lerobot's `hw_to_dataset_features`.
 
-The normalized chunk and the guidance diagnostics come back as extra attributes of the
-`TimedAction`s (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets.
+The normalized chunk and the guidance diagnostics come back as extra attributes of the first
+`TimedAction` (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ class RemoteChunkSource:
         if not timed or not hasattr(timed[0], "qgf_chunk"):
             raise QGFError(f"The server at {self.host_port} is not a qgf server (its actions carry no normalized chunk); start it with `qgf serve`.")
         actions = np.stack([np.asarray(a.get_action(), dtype=np.float32) for a in timed])
-        chunk = np.stack([np.asarray(a.qgf_chunk, dtype=np.float32) for a in timed])
+        chunk = np.asarray(timed[0].qgf_chunk, dtype=np.float32)
         diagnostics = getattr(timed[0], "qgf_diagnostics", None)
         # Like the in-process source: diagnostics only when a critic scored the chunk.
         scored = diagnostics is not None and diagnostics.get("q_unguided") is not None or (diagnostics or {}).get("q_guided") is not None

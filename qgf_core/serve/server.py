@@ -13,7 +13,7 @@ this side only:
   from that same forward pass (one image encoding per chunk, shared by policy and critic);
 - every chunk is logged (latency split into policy and guidance time, Q before / after guidance) to
   JSONL, with a summary line every N chunks;
-- each returned `TimedAction` also carries `qgf_chunk` (its normalized action) and the first one
+- the first returned `TimedAction` also carries `qgf_chunk` (the normalized chunk, numpy (n, A)) and
   `qgf_diagnostics`; a stock client ignores them, `RemoteChunkSource` records them.
 """
 
@@ -332,8 +332,9 @@ class QGFPolicyServer(PolicyServer):
         self.last_processed_obs = observation_t
         timed = self._time_action_chunk(observation_t.get_timestamp(), list(actions), observation_t.get_timestep())
         diagnostics = chunk_diagnostics(result.diagnostics)
-        for action, normalized in zip(timed, chunk):
-            action.qgf_chunk = normalized  # extra attribute: ignored by lerobot's client, recorded by ours
+        # Extra attribute, ignored by lerobot's client, recorded by ours: the whole normalized chunk as one
+        # numpy array on the first action (50 more pickled tensors would double the payload's cost).
+        timed[0].qgf_chunk = chunk.numpy()
         t3 = time.perf_counter()
         guidance_s = self.critic.seconds if self.critic is not None else 0.0
         timing = {
