@@ -42,8 +42,8 @@ def _table(dataset: Path, rows: list[dict]):
     from rich.table import Table
 
     table = Table(title=f"{dataset}  ({len(rows)} episodes)")
-    for column in ("episode", "frames", "duration (s)", "outcome", "set by", "set at", "changes"):
-        table.add_column(column, justify="right" if column in ("episode", "frames", "duration (s)", "changes") else "left")
+    for column in ("episode", "frames", "seconds", "outcome", "set by", "set at (UTC)", "changes"):
+        table.add_column(column, justify="right" if column in ("episode", "frames", "seconds", "changes") else "left", no_wrap=True)
     colour = {"success": "green", "failure": "red", "timeout": "yellow"}
     for r in rows:
         outcome = r["outcome"] or "-"
