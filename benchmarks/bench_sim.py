@@ -30,7 +30,7 @@ def run(config, seeds) -> dict:
     expert = ScriptedExpert(env)
     outcomes, steps = [], 0
     t_expert = t_env = 0.0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
@@ -47,6 +47,7 @@ def run(config, seeds) -> dict:
                     break
             outcomes.append({"seed": seed, "outcome": info["outcome"], "failure_reason": info["failure_reason"], "steps": info["steps"]})
         wall = time.perf_counter() - start
+        cpu = time.process_time() - cpu_start  # all threads of this process (llvmpipe's included)
         # Rendering share of env.step: time the two renders alone on the final state.
         n = 50
         t0 = time.perf_counter()
@@ -68,6 +69,8 @@ def run(config, seeds) -> dict:
         "mean_steps_per_episode": steps / len(outcomes),
         "wall_s": wall,
         "control_steps_per_s": steps / wall,
+        "cpu_s": cpu,
+        "control_steps_per_cpu_s": steps / cpu,
         "real_time_factor": steps / wall / config.fps,
         "expert_ms_per_step": t_expert / steps * 1000,
         "env_step_ms": t_env / steps * 1000,
@@ -92,6 +95,7 @@ def main() -> None:
         f"default settings ({backend}, 2 cameras at 64x64, no shadows or anti-aliasing): success {main_run['successes']}/{main_run['episodes']}"
         f" ({main_run['success_rate']:.0%}), {main_run['mean_steps_per_episode']:.0f} steps/episode, "
         f"{main_run['control_steps_per_s']:.1f} control steps/s = {main_run['real_time_factor']:.1f}x real time "
+        f"at load average {os.getloadavg()[0]:.1f} ({main_run['control_steps_per_cpu_s']:.1f} steps per CPU second) "
         f"(expert {main_run['expert_ms_per_step']:.1f} ms + env step {main_run['env_step_ms']:.1f} ms per step; "
         f"two renders {main_run['render_both_cameras_ms']:.1f} ms)"
     )
@@ -109,16 +113,16 @@ def main() -> None:
             {"image_size": 256},
         ]
         print(f"\nside by side on seeds {seeds.start}..{seeds.stop - 1}:")
-        print(f"{'setting':>26} {'steps/s':>8} {'x real time':>11} {'renders ms':>10} {'vs default':>10}")
+        print(f"{'setting':>30} {'steps/s':>8} {'steps/cpu-s':>11} {'x real time':>11} {'renders ms':>10} {'cpu vs default':>14}")
         for overrides in settings:
             r = run(SimConfig(**overrides), seeds)
             r["overrides"] = overrides
             comparison.append(r)
-            ratio = r["control_steps_per_s"] / comparison[0]["control_steps_per_s"]
+            ratio = r["control_steps_per_cpu_s"] / comparison[0]["control_steps_per_cpu_s"]
             name = ", ".join(f"{k}={v}" for k, v in overrides.items()) or "default (64 px, no AA/shadows)"
             print(
-                f"{name:>26} {r['control_steps_per_s']:>8.1f} {r['real_time_factor']:>11.1f}"
-                f" {r['render_both_cameras_ms']:>10.1f} {ratio:>10.2f}"
+                f"{name:>30} {r['control_steps_per_s']:>8.1f} {r['control_steps_per_cpu_s']:>11.1f} {r['real_time_factor']:>11.1f}"
+                f" {r['render_both_cameras_ms']:>10.1f} {ratio:>14.2f}"
             )
 
     result = {
