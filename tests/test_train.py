@@ -64,6 +64,10 @@ def test_dataset_gives_iql_transitions_with_float32_tokens(store):
     handle = train._file
     train[0]
     assert train._file is handle  # one open file per process, not one per item
+    # A DataLoader worker opens its own handle (h5py handles must not cross a fork) and reads the same data.
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(train, [3, 1]), batch_size=2, num_workers=1, collate_fn=train.collate)
+    (from_worker,) = list(loader)
+    assert torch.equal(from_worker["tokens"], train.__getitems__([3, 1])["tokens"])
 
 
 def test_missing_tokens_ask_for_extract(tmp_path):
