@@ -335,3 +335,10 @@ def test_chunk_log_lines_and_summary(tmp_path):
     log.close()
     records = log_lines(tmp_path / "s.jsonl")
     assert [r["event"] for r in records] == ["chunk"] * 4 + ["rejected"] and records[0]["beta"] == "inf"
+
+
+def test_cli_refuses_a_remote_host_before_loading_anything(tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run([sys.executable, "-m", "qgf_cli.main", "serve", "--host", "0.0.0.0", "--no-critic", "--data-dir", str(tmp_path)],
+                         capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
+    assert out.returncode == 2 and "--allow-remote" in out.stderr and "unpickles" in out.stderr and "Traceback" not in out.stderr
