@@ -54,7 +54,7 @@ class AlignSummary:
     forced_terminal: int = 0  # chunks made terminal only because no later chunk exists in their episode
     frames: int = 0  # observation frames stored
     seconds: float = 0.0  # wall time of the whole call (imports and policy loading included)
-    write_seconds: float = 0.0  # wall time reading episodes and writing the store
+    write_seconds: float = 0.0  # wall time reading episodes and writing the store (progress bar teardown excluded)
     frames_per_s: float = 0.0  # stored frames per second of write_seconds
 
 
@@ -106,8 +106,9 @@ def has_sampler_chunks(ds) -> bool:
     return "chunk.actions" in ds.meta.features and "chunk.produced" in ds.meta.features
 
 
-def plan_dataset(ds, *, labels: dict, replan_every: int, skip_unlabelled: bool, skipped: list[str]) -> list[EpisodePlan]:
+def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unlabelled: bool, skipped: list[str]) -> list[EpisodePlan]:
     """Plan the episodes of one dataset from metadata and two small columns (no images)."""
+    ds = rec.ds
     root = Path(ds.root)
     for key in ("observation.state", "action"):
         if key not in ds.meta.features:
@@ -117,12 +118,11 @@ def plan_dataset(ds, *, labels: dict, replan_every: int, skip_unlabelled: bool, 
     unlabelled = []
     plans = []
     for ep in range(ds.meta.total_episodes):
-        meta = ds.meta.episodes[ep]
         label = labels.get(ep)
         if label is None:
             unlabelled.append(ep)
             continue
-        start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+        start, stop = rec.bounds(ep)
         length = stop - start
         if sampler:
             chunk_frames = np.flatnonzero(produced_col[start:stop] > 0.5)
@@ -196,19 +196,37 @@ def _numpy(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
 
 
-def read_episode(ds, plan: EpisodePlan, cameras: list[str]) -> dict[str, Any]:
+class Recording:
+    """A LeRobotDataset with its column views made once (building a `datasets` view costs ~10 ms each)."""
+
+    def __init__(self, ds):
+        self.ds = ds
+        hf = ds.hf_dataset
+        numeric = [c for c in ("observation.state", "action", "timestamp", "chunk.actions") if c in hf.column_names]
+        self.numeric = hf.with_format("numpy", columns=numeric)
+        image_keys = [k for k in ds.meta.image_keys if k in hf.column_names]
+        self.images = hf.with_format(None, columns=image_keys) if image_keys else None
+        eps = ds.meta.episodes  # one column read each: a row lookup here costs as much as a column
+        self.starts = np.asarray(eps["dataset_from_index"], dtype=np.int64)
+        self.stops = np.asarray(eps["dataset_to_index"], dtype=np.int64)
+        self.video_from = {k: np.asarray(eps[f"videos/{k}/from_timestamp"], dtype=np.float64) for k in ds.meta.video_keys}
+
+    def bounds(self, episode_index: int) -> tuple[int, int]:
+        return int(self.starts[episode_index]), int(self.stops[episode_index])
+
+
+def read_episode(rec: Recording, plan: EpisodePlan, cameras: list[str]) -> dict[str, Any]:
     """Raw state, images and chunks of an episode's chunk frames (images decoded only for those frames)."""
-    meta = ds.meta.episodes[plan.episode_index]
-    start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
-    hf = ds.hf_dataset.with_format("numpy")
+    ds = rec.ds
+    start, stop = rec.bounds(plan.episode_index)
     rows = (start + plan.chunk_frames).tolist()
-    columns = ["observation.state", "timestamp"] + (["chunk.actions"] if plan.chunk_source == SOURCE_SAMPLER else [])
-    picked = hf.select_columns(columns)[rows] if rows else {c: np.zeros((0,)) for c in columns}
-    out: dict[str, Any] = {"state": np.asarray(picked["observation.state"], dtype=np.float32).reshape(len(rows), -1)}
+    k = len(rows)
+    picked = rec.numeric[rows] if rows else {}
+    out: dict[str, Any] = {"state": np.asarray(picked.get("observation.state", np.zeros((0, 1))), dtype=np.float32).reshape(k, -1)}
     if plan.chunk_source == SOURCE_SAMPLER:
-        out["actions"] = np.asarray(picked["chunk.actions"], dtype=np.float32).reshape(len(rows), CHUNK_SIZE, -1)
+        out["actions"] = np.asarray(picked.get("chunk.actions", np.zeros((0,))), dtype=np.float32).reshape(k, CHUNK_SIZE, -1)
     else:
-        executed = np.asarray(hf.select_columns(["action"])[start:stop]["action"], dtype=np.float32)
+        executed = np.asarray(rec.numeric[start:stop]["action"], dtype=np.float32)
         out["raw_actions"] = rebuild_chunks(executed, plan.chunk_frames)
     out["images"] = {}
     for cam in cameras:
@@ -217,20 +235,20 @@ def read_episode(ds, plan: EpisodePlan, cameras: list[str]) -> dict[str, Any]:
             h, w = ds.meta.features[key]["shape"][:2]
             out["images"][cam] = np.zeros((0, h, w, 3), np.uint8)
         elif key in ds.meta.video_keys:
-            out["images"][cam] = _decode_video(ds, plan.episode_index, key, np.asarray(picked["timestamp"]).reshape(-1))
+            shift = float(rec.video_from[key][plan.episode_index])
+            out["images"][cam] = _decode_video(ds, plan.episode_index, key, shift + np.asarray(picked["timestamp"]).reshape(-1))
         else:
-            pil = ds.hf_dataset.with_format(None).select_columns([key])[rows][key]
+            pil = rec.images[rows][key]
             out["images"][cam] = np.stack([np.asarray(im.convert("RGB"), dtype=np.uint8) for im in pil])
     return out
 
 
 def _decode_video(ds, episode_index: int, key: str, timestamps: np.ndarray) -> np.ndarray:
+    """Frames at these timestamps of the video file (already shifted to the file's time base)."""
     from lerobot.datasets.video_utils import decode_video_frames
 
-    meta = ds.meta.episodes[episode_index]
-    shift = float(meta[f"videos/{key}/from_timestamp"])
     path = Path(ds.root) / ds.meta.get_video_file_path(episode_index, key)
-    frames = decode_video_frames(path, [shift + float(t) for t in timestamps], ds.tolerance_s, "pyav", return_uint8=True)
+    frames = decode_video_frames(path, [float(t) for t in timestamps], ds.tolerance_s, "pyav", return_uint8=True)
     return frames.permute(0, 2, 3, 1).contiguous().numpy()  # (k, C, H, W) -> (k, H, W, 3) as the env gives them
 
 
@@ -303,12 +321,12 @@ def align(
     policy = resolve_policy(policy, sessions, datasets)
 
     # 1. plans from metadata only
-    opened, plans, skipped = {}, [], []
+    opened, recordings, plans, skipped = {}, {}, [], []
     for path in datasets:
-        ds = open_dataset(path)
-        opened[path] = ds
+        opened[path] = ds = open_dataset(path)
+        recordings[path] = rec = Recording(ds)
         every = _replan_every(replan_every, sessions[path])
-        plans += plan_dataset(ds, labels=read_labels(path), replan_every=every, skip_unlabelled=skip_unlabelled, skipped=skipped)
+        plans += plan_dataset(rec, labels=read_labels(path), replan_every=every, skip_unlabelled=skip_unlabelled, skipped=skipped)
     if not plans:
         raise QGFError("No labelled episodes to align; label them with `qgf label`.")
     split_episodes(plans, val_episodes, seed)
@@ -325,7 +343,7 @@ def align(
         with progress(console) as bar:
             task = bar.add_task("align", total=total_frames, info="")
             for plan in plans:
-                ep = read_episode(opened[plan.dataset], plan, cameras)
+                ep = read_episode(recordings[plan.dataset], plan, cameras)
                 state = _numpy(policy.normalize_state(ep["state"])).reshape(len(plan.chunk_frames), state_dim)
                 if plan.chunk_source == SOURCE_SAMPLER:
                     actions = ep["actions"]  # the sampler's output: already normalized by this policy
@@ -342,11 +360,13 @@ def align(
                 done = writer.num_frames
                 rate = done / max(time.perf_counter() - t_write, 1e-9)
                 bar.update(task, completed=done, info=f"{rate:,.0f} frames/s")
+            loop_seconds = time.perf_counter() - t_write  # before the bar's own teardown
         # Chunk spacing used for each rebuilt dataset (sampler datasets keep the points they recorded).
         rebuilt = sorted({p.dataset for p in plans if p.chunk_source == SOURCE_REBUILT})
         extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt}}
+        t_commit = time.perf_counter()
         writer.commit(policy=policy.identity, chunk_source=chunk_source, fps=fps, split_seed=seed, extra=extra)
-        write_seconds = time.perf_counter() - t_write
+        write_seconds = loop_seconds + time.perf_counter() - t_commit
     except BaseException:
         writer.abort()
         raise
