@@ -147,6 +147,27 @@ def test_bottle_off_the_table_fails_early(env):
     assert reward == 0.0 and not info["is_success"]
 
 
+def test_bottle_knocked_over_on_the_table_fails_after_a_while(env):
+    env.reset(seed=3)
+    radius, _ = env.bottle_size()
+    lying = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]
+    env.set_bottle_pose([0.45, 0.2, radius + 0.001], lying)
+    needed = round(env.config.knocked_over_s * env.config.fps)
+    for step in range(1, needed + 10):
+        _, reward, terminated, truncated, info = env.step(hold(env))
+        if terminated:
+            break
+    assert terminated and needed - 3 <= step <= needed + 3  # rests within a few steps of landing
+    assert info["outcome"] == "failure" and info["failure_reason"] == "bottle_knocked_over"
+
+
+def test_a_carried_bottle_is_never_knocked_over(env):
+    env.reset(seed=3)
+    radius, _ = env.bottle_size()
+    env.set_bottle_pose([0.45, 0.2, 0.25], [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])  # sideways, in the air
+    assert not env.bottle_knocked_over()
+
+
 def test_timeout_is_a_truncation_with_its_own_outcome():
     from qgf_core.sim import BottleToBoxEnv
 

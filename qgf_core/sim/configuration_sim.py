@@ -21,6 +21,7 @@ class SimConfig:
     fps: int = 15  # control steps per simulated second
     physics_substeps: int = 33  # mj_step calls per control step (timestep = 1 / (fps * substeps), about 2 ms)
     timeout_s: float = 180.0  # simulated seconds from the first step before the episode ends as "timeout"
+    knocked_over_s: float | None = 2.0  # end as failure "bottle_knocked_over" once the bottle lies on its side on the table this long (None: never)
     distractor: bool = False  # place a yellow tape measure in the workspace, visible in the body camera
     perturbations: tuple[str, ...] = ()  # extra scene changes by name: "distractor", "lighting", "table_texture"
     bottle_xy: tuple[float, float] = (0.45, 0.15)  # nominal bottle position on the table (m, robot base frame)

@@ -5,8 +5,9 @@ with 7 joint angles (rad) and the gripper-closed flag (1 after a close command, 
 Action: float (8,) = 7 joint position targets (rad) + gripper command (0 open .. 1 closed), at `fps`.
 
 An episode ends with one outcome: "success" (the bottle was released and rests inside the box,
-upright or on its side), "failure" (the bottle fell off the table) or "timeout" (`timeout_s` of
-simulated time since the first step, reported as truncation).
+upright or on its side), "failure" (the bottle fell off the table, or lies knocked over on the table
+for `knocked_over_s`) or "timeout" (`timeout_s` of simulated time since the first step, reported as
+truncation).
 """
 
 from __future__ import annotations
@@ -100,6 +101,7 @@ class BottleToBoxEnv(gym.Env):
         )
         self._renderer = None
         self._steps = 0
+        self._knocked_over_steps = 0
         self._gripper_closed = False
         self._outcome: str | None = None
         self._failure_reason: str | None = None
@@ -192,6 +194,7 @@ class BottleToBoxEnv(gym.Env):
         self._apply_scene(self.scene)
         mujoco.mj_forward(m, d)
         self._steps = 0
+        self._knocked_over_steps = 0
         self._gripper_closed = False
         self._outcome, self._failure_reason = None, None
         return self._observation(), self._info(is_success=False)
@@ -211,8 +214,12 @@ class BottleToBoxEnv(gym.Env):
 
         success = False
         if self._outcome is None:
+            self._knocked_over_steps = self._knocked_over_steps + 1 if self.bottle_knocked_over() else 0
+            knocked_over_s = self.config.knocked_over_s
             if self.bottle_position()[2] < OFF_TABLE_Z_M:
                 self._outcome, self._failure_reason = "failure", "bottle_off_table"
+            elif knocked_over_s is not None and self._knocked_over_steps >= max(1, round(knocked_over_s * self.config.fps)):
+                self._outcome, self._failure_reason = "failure", "bottle_knocked_over"
             elif self.bottle_in_box() and self.bottle_released() and self.bottle_resting():
                 self._outcome, success = "success", True
             elif self._steps >= self.config.max_steps:
@@ -229,6 +236,14 @@ class BottleToBoxEnv(gym.Env):
         axis_z = abs(self.data.xmat[self._bottle_body][8])  # z component of the bottle's axis
         lowest = offset[2] - axis_z * hh - np.sqrt(max(0.0, 1.0 - axis_z**2)) * r
         return bool(np.all(np.abs(offset[:2]) < BOX_INNER_HALF_M) and -0.01 < lowest < BOX_WALL_HEIGHT_M - 0.03)
+
+    def bottle_knocked_over(self) -> bool:
+        """The bottle lies on its side on the table outside the box, untouched and at rest (only then:
+        a bottle carried sideways is not knocked over)."""
+        axis_z = abs(self.data.xmat[self._bottle_body][8])
+        r, _ = self.bottle_size()
+        on_table = self.bottle_position()[2] < r + 0.015
+        return bool(axis_z < 0.5 and on_table and not self.bottle_in_box() and self.bottle_resting() and not self.bottle_touches_fingers())
 
     def bottle_released(self) -> bool:
         """The gripper was commanded open and no finger touches the bottle."""
