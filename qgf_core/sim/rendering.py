@@ -47,6 +47,17 @@ def select_backend() -> str:
     return chosen
 
 
+def _gl_renderer_name() -> str:
+    """GL_RENDERER of the current context, e.g. "llvmpipe (LLVM 15.0.6, 256 bits)" on a CPU machine."""
+    try:
+        from OpenGL import GL
+
+        name = GL.glGetString(GL.GL_RENDERER)
+        return name.decode() if isinstance(name, bytes) else str(name or "")
+    except Exception:  # noqa: BLE001 - only a detail for the report
+        return ""
+
+
 def check_rendering(size: int = 64) -> dict:
     """Render both cameras of the scene once: {"ok", "backend", "detail"} for `qgf doctor`."""
     backend = select_backend()
@@ -64,13 +75,15 @@ def check_rendering(size: int = 64) -> dict:
             for _ in range(frames // 2):
                 env.render_cameras()
             ms = (time.perf_counter() - start) / frames * 1000
+            gl = _gl_renderer_name()
         finally:
             env.close()
         images = obs["pixels"]
         blank = [name for name, img in images.items() if int(np.ptp(img)) == 0]
         if blank:
             return {"ok": False, "backend": backend, "detail": f"camera(s) {blank} rendered a blank image"}
-        return {"ok": True, "backend": backend, "detail": f"{len(images)} cameras at {size}x{size}, {ms:.1f} ms/frame"}
+        detail = f"{len(images)} cameras at {size}x{size}, {ms:.1f} ms/frame" + (f" ({gl})" if gl else "")
+        return {"ok": True, "backend": backend, "detail": detail}
     except Exception as exc:  # noqa: BLE001 - doctor reports any failure as one line
         others = [b for b in BACKENDS if b != backend]
         hint = f"; MUJOCO_GL={others[0]} may work" if others and _probe(others[0])[0] else ""
