@@ -155,10 +155,11 @@ def test_expectile_half_recovers_monte_carlo_returns_on_a_tabular_chain():
     q_mc, v_mc = _mc_values(rows, returns)
     batch = _chain_batch(rows, (2, 3), rng)  # full batch: the fixed point is the data's own Bellman equation
     member = _member(TableQ(L, 2), TableV(L), lr=0.05)
-    config = IQLConfig(expectile=0.5, discount=GAMMA, polyak=0.05, grad_clip=1e6)
-    for _ in range(1500):
+    config = IQLConfig(expectile=0.5, discount=GAMMA, polyak=0.1, grad_clip=1e6)  # faster target than 0.005: a short test
+    for _ in range(500):
         iql_step(member, batch, config)
-    # Tolerance 0.02: MC averages of ~10^4 visits differ from the data's Bellman fixed point by < 0.01.
+    # Tolerance 0.02: the fixed point reached (measured max errors 0.005 V, 0.012 Q) is the data's own
+    # Bellman solution, which differs from every-visit MC averages over ~8,600 visits by about 0.01.
     assert np.abs(member.v.table.detach().numpy() - v_mc).max() < 0.02, (member.v.table, v_mc)
     assert np.abs(member.q.table.detach().numpy() - q_mc).max() < 0.02, (member.q.table, q_mc)
 

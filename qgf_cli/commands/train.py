@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Optional
@@ -57,6 +58,9 @@ def command(
         raise QGFError("--resume needs --name NAME of the run to continue (see <data-dir>/runs/).")
     if dim_model % heads:
         raise QGFError(f"--heads {heads} does not divide --dim-model {dim_model}; pick a width that is a multiple of the heads.")
+    if name is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # Each process would pick its own timestamp.
+        raise QGFError("Under `accelerate launch` / torchrun pass --name NAME so every process writes the same run.")
     name = name or datetime.now().strftime("critic-%Y%m%d-%H%M%S")
     chunk_file = chunks if chunks is not None else paths.chunks_path(data_dir)
     critic_config = CriticConfig(dim_model=dim_model, n_layers=layers, n_heads=heads, dim_feedforward=4 * dim_model, dropout=dropout)
