@@ -193,3 +193,25 @@ def test_cli_missing_tokens_is_one_red_line_and_exit_2(tmp_path):
                             capture_output=True, text=True, timeout=300, env=env)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "Error:" in result.stderr and "qgf extract" in " ".join(result.stderr.split())
+
+
+@pytest.mark.slow
+def test_trains_on_a_store_made_by_align_and_extract(tmp_path):
+    """End to end with the real writers: tiny LeRobotDataset -> align -> extract (tiny SmolVLA) -> train -> load."""
+    from recording_factory import make_recording, stats_policy_dir
+
+    from qgf_core.chunks.align import align
+    from qgf_core.chunks.extract import extract
+    from qgf_core.policy import load_policy
+
+    policy = load_policy(stats_policy_dir(tmp_path / "policy"), device="cpu")
+    raw = make_recording(tmp_path / "raw" / "session_x", [(60, "success"), (40, "failure"), (50, "timeout"), (60, "success")],
+                         policy=policy.identity, replan_every=10, hw=(64, 64))
+    store = align([raw], tmp_path / "chunks.h5", val_episodes=1).out
+    extract(store, policy, batch_size=8, device="cpu")
+    result = train_critic(store, tmp_path / "critics" / "e2e", tmp_path / "runs" / "e2e", TINY, IQLConfig(epochs=1),
+                          device="cpu", show_progress=False)
+    critic = load_critic(result.critic_dir, policy=policy.identity, token_form=policy.token_form)
+    assert tuple(critic.qgf_config["token_shape"]) == tuple(policy.token_shape)
+    batch = ChunkDataset(store, VAL).__getitems__([0, 1])
+    assert critic(batch["state"], batch["tokens"], batch["actions"]).shape == (2,)
