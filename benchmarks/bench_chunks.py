@@ -2,14 +2,14 @@
 
 Writes a synthetic recording (real LeRobotDataset via tests/recording_factory.py, not timed), aligns
 it with the tiny SmolVLA's statistics and extracts its visual tokens, timing both. Image content
-matters for gzip, so the camera frames are smooth and sim-like (a gradient, a moving block, mild
-noise), not white noise. File size per 1,000 chunks is measured for the tiny policy (tokens 128 x 64)
+matters for gzip: `--images synthetic` (default) is a gradient with a moving block and +-4 sensor-like
+noise, `--images sim` renders the built-in MuJoCo simulator (noise-free). File size per 1,000 chunks is measured for the tiny policy (tokens 128 x 64)
 and estimated for smolvla_base (tokens 128 x 960 float16 = 245,760 bytes per frame, added to the
 measured non-token bytes); the estimate is arithmetic, marked as such in the JSON.
 Results: benchmarks/results/chunks.json.
 
-    .venv/bin/python benchmarks/bench_chunks.py                      # 6 episodes x 150 frames, 128 px
-    .venv/bin/python benchmarks/bench_chunks.py --hw 256 --episodes 10
+    .venv/bin/python benchmarks/bench_chunks.py                      # 6 episodes x 150 frames, a chunk every 10, 128 px
+    .venv/bin/python benchmarks/bench_chunks.py --images sim --out benchmarks/results/chunks_sim.json
 """
 
 from __future__ import annotations
@@ -48,8 +48,29 @@ def sim_like_frames(length: int, hw: int, seed: int):
             yield np.clip(noisy, 0, 255).astype(np.uint8)
 
 
-def make_bench_recording(root: Path, episodes: int, length: int, hw: int, replan: int, identity: dict) -> Path:
-    """Like tests/recording_factory.make_recording, with sim-like images."""
+def sim_frames(length: int, hw: int, seed: int):
+    """Real renders of the built-in simulator (body, wrist) while the arm sweeps around its start pose."""
+    import numpy as np
+
+    from qgf_core.sim.env import BottleToBoxEnv
+
+    env = BottleToBoxEnv(image_size=hw)
+    obs, _ = env.reset(seed=seed)
+    start = obs["agent_pos"].copy()
+    try:
+        for i in range(length):
+            for cam in ("body", "wrist"):
+                yield obs["pixels"][cam]
+            action = start.copy()
+            action[:7] += 0.4 * np.sin(0.05 * i + np.arange(7))
+            action[7] = float(i > length // 2)
+            obs, *_ = env.step(action)
+    finally:
+        env.close()
+
+
+def make_bench_recording(root: Path, episodes: int, length: int, hw: int, replan: int, identity: dict, images: str) -> Path:
+    """Like tests/recording_factory.make_recording, with sim-like or simulator-rendered images."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -60,7 +81,7 @@ def make_bench_recording(root: Path, episodes: int, length: int, hw: int, replan
     ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=15, features=features((hw, hw)), use_videos=False)
     outcomes = []
     for e in range(episodes):
-        frames = sim_like_frames(length, hw, seed=e)
+        frames = sim_frames(length, hw, seed=e) if images == "sim" else sim_like_frames(length, hw, seed=e)
         for i in range(length):
             produced = i % replan == 0
             ds.add_frame({
@@ -83,10 +104,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=6, help="episodes in the synthetic recording")
     ap.add_argument("--length", type=int, default=150, help="frames per episode (15 Hz)")
-    ap.add_argument("--replan", type=int, default=25, help="a chunk every K frames")
+    ap.add_argument("--replan", type=int, default=10, help="a chunk every K frames")
     ap.add_argument("--hw", type=int, default=128, help="camera image height = width")
     ap.add_argument("--batch-size", type=int, default=32, help="extract batch size")
     ap.add_argument("--device", default="cpu", help="torch device for extract")
+    ap.add_argument("--images", choices=("synthetic", "sim"), default="synthetic",
+                    help="camera content: synthetic (gradient, moving block, +-4 noise) or renders of the built-in simulator")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "chunks.json"))
     args = ap.parse_args()
 
@@ -102,7 +125,7 @@ def main() -> None:
         tmp = Path(tmp)
         policy = load_policy(build_tiny_policy(tmp / "tiny_policy"), device=args.device)
         t = time.perf_counter()
-        raw = make_bench_recording(tmp / "raw" / "bench", args.episodes, args.length, args.hw, args.replan, policy.identity)
+        raw = make_bench_recording(tmp / "raw" / "bench", args.episodes, args.length, args.hw, args.replan, policy.identity, args.images)
         record_s = time.perf_counter() - t
         store = tmp / "chunks.h5"
         a = align([raw], store, policy=policy)
@@ -121,7 +144,7 @@ def main() -> None:
     result = {
         "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, torch threads 1, device {args.device}",
-        "setup": vars(args) | {"frames": frames, "chunks": chunks, "image_content": "synthetic sim-like (gradient, moving block, +-4 noise)"},
+        "setup": vars(args) | {"frames": frames, "chunks": chunks, "image_content": "built-in simulator renders" if args.images == "sim" else "synthetic (gradient, moving block, +-4 noise)"},
         "recording_write_s": round(record_s, 2),
         "align": {"frames": a.frames, "write_s": round(a.write_seconds, 3), "frames_per_s": round(a.frames_per_s, 1),
                   "call_s_with_loading": round(a.seconds, 2)},
