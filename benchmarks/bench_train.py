@@ -62,7 +62,7 @@ def measure(token_shape, steps: int, warmup: int, device: str, workdir: Path) ->
     for _ in range(warmup):
         iql_step(member, _to(next(stream), accelerator.device), iql)
     sync()
-    examples, started = 0, time.perf_counter()
+    examples, started, cpu_started = 0, time.perf_counter(), time.process_time()
     load_seconds = 0.0
     for _ in range(steps):
         t0 = time.perf_counter()
@@ -72,6 +72,7 @@ def measure(token_shape, steps: int, warmup: int, device: str, workdir: Path) ->
         examples += len(batch["reward"])
     sync()
     elapsed = time.perf_counter() - started
+    cpu_seconds = time.process_time() - cpu_started  # all threads of this process; less sensitive to other load
     dataset.close()
     store.unlink()
     rate = examples / elapsed
@@ -81,6 +82,8 @@ def measure(token_shape, steps: int, warmup: int, device: str, workdir: Path) ->
         "batch_size": iql.batch_size,
         "examples_per_s": round(rate, 2),
         "step_ms": round(1000 * elapsed / steps, 1),
+        "examples_per_cpu_s": round(examples / cpu_seconds, 2),
+        "cpu_utilisation": round(cpu_seconds / elapsed, 2),
         "data_loading_share": round(load_seconds / elapsed, 3),
         "epoch_s_7970_chunks_extrapolated": round(PAPER_TRAIN_CHUNKS / rate, 1),
     }
@@ -107,7 +110,7 @@ def main() -> None:
             results.append(row)
             print(
                 f"tokens {token_shape[0]}x{token_shape[1]:<4}  {row['examples_per_s']:8.1f} examples/s  "
-                f"{row['step_ms']:7.1f} ms/step  data {100 * row['data_loading_share']:.0f}%  "
+                f"{row['step_ms']:7.1f} ms/step  {row['examples_per_cpu_s']:.1f} examples/CPU-s  data {100 * row['data_loading_share']:.0f}%  "
                 f"epoch of {PAPER_TRAIN_CHUNKS} chunks ~ {row['epoch_s_7970_chunks_extrapolated']:.0f} s (extrapolated)"
             )
     device_name = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else platform.processor() or "cpu"
@@ -121,7 +124,7 @@ def main() -> None:
         "load_average_before": round(load_before, 2),
         "torch": torch.__version__,
         "measured_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "note": "epoch_s_7970_chunks_extrapolated = 7970 / examples_per_s (not measured); the machine is shared, see load_average_before",
+        "note": "epoch_s_7970_chunks_extrapolated = 7970 / examples_per_s (not measured); the machine is shared, see load_average_before; examples_per_cpu_s divides by this process's CPU time",
         "results": results,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

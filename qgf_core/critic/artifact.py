@@ -165,7 +165,9 @@ def load_critic(directory: str | os.PathLike, policy=None, token_form: str | Non
     except RuntimeError as exc:
         raise QGFError(f"{directory / WEIGHTS} does not match its {CONFIG} ({str(exc).splitlines()[0]}); re-run `qgf train`.") from None
     critic = ensemble.members[0] if ensemble.num_members == 1 else ensemble
-    critic = critic.to(torch.device(device)).eval()
+    from qgf_core.device import resolve_device
+
+    critic = critic.to(torch.device(resolve_device(device))).eval()
     critic.requires_grad_(False)
     critic.qgf_config = config
     critic.qgf_dir = directory
