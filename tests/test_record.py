@@ -304,3 +304,28 @@ def test_bad_robot_config_is_one_sentence(tmp_path, tiny_policy_dir):
     config.write_text("type: no_such_robot\n")
     result = qgf("record", "--out", tmp_path / "x", "--policy", tiny_policy_dir, "--robot-config", config, "--episodes", "1")
     assert isinstance(result.exception, QGFError) and "robot.yaml" in str(result.exception)
+
+
+def test_served_episode_equals_the_in_process_one(recording, tiny_policy, tmp_path):
+    """`qgf record --server`: the episode goes through `qgf serve` (lerobot's gRPC protocol) and, with the
+    same episode seed, is the in-process episode action for action."""
+    from qgf_core.rollouts.dataset import open_dataset
+    from qgf_core.rollouts.session import read_session
+    from qgf_core.serve import ServeConfig
+    from qgf_core.serve.server import start_server
+
+    running = start_server(ServeConfig(port=0, critic=None, log_path=tmp_path / "serve.jsonl", log_every=0, device="cpu"),
+                           say=lambda line: None, frozen=tiny_policy)
+    try:
+        root = tmp_path / "served"
+        result = qgf("record", "--out", root, "--server", running.address, "--timeout-s", f"{TIMEOUT_S:g}",
+                     "--replan-every", str(REPLAN), "--episodes", "1", "--seed", "8")
+        assert result.exit_code == 0, result.output + repr(result.exception)
+    finally:
+        running.stop()
+    session = read_session(root)
+    assert session.condition == "baseline" and session.extra["server"] == running.address
+    assert session.policy["fingerprint"] == tiny_policy.identity["fingerprint"]
+    served = np.stack([f["action"].numpy() for f in frames_of(open_dataset(root), 0)])
+    local = np.stack([f["action"].numpy() for f in frames_of(open_dataset(recording), 1)])  # seed 7 + 1
+    np.testing.assert_allclose(served, local, rtol=0, atol=1e-5)

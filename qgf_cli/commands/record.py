@@ -60,8 +60,11 @@ def command(
 
     console = Console(stderr=True)
     critic_dir = resolve_critic(critic, data_dir)
-    condition = condition or default_condition(critic, beta)
-    name = name or (out.name if out is not None else default_name(condition))
+    if server is not None and critic is not None:
+        raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
+    # With --server the server's critic decides the default condition (filled in once it has answered).
+    shown = condition or ("served" if server is not None else default_condition(critic, beta))
+    name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
     if resume and not root.exists():
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
@@ -70,7 +73,7 @@ def command(
 
     request = RecordRequest(
         root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, beta=beta if critic_dir is not None else None,
-        condition=condition, distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
+        condition=condition or (None if server is not None else default_condition(critic, beta)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
     )

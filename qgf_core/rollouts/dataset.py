@@ -212,8 +212,11 @@ class RolloutWriter:
 
     def save_episode(self) -> int:
         """Write the buffered episode and finalize the files; returns its episode index."""
+        import datasets
+
         dataset = self._open()
         index = dataset.meta.total_episodes
+        datasets.disable_progress_bars()  # lerobot turns them back on after each of its own calls
         dataset.save_episode()
         dataset.finalize()
         self._dataset = None

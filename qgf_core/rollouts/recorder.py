@@ -351,7 +351,7 @@ class RecordRequest:
     policy: str | None = None  # checkpoint dir or hub id; None: the shipped simulator policy
     critic_dir: Path | None = None  # critic directory; None records the frozen baseline
     beta: float | None = None  # guidance strength (only with a critic)
-    condition: str = "baseline"  # free-text tag stored in the session
+    condition: str | None = None  # free-text tag stored in the session (None: baseline or qgf-beta<beta>)
     distractor: bool = False  # simulator tape-measure distractor
     seed: int | None = None  # session seed (None: 0, or the stored one with resume)
     timeout_s: float = 180.0  # the paper's clock
@@ -396,8 +396,8 @@ def _chunk_source(request: RecordRequest, seed: int):
         except ImportError:
             raise QGFError("--server needs qgf_core.serve.client (the `qgf serve` client), which this install does not have; leave --server out.") from None
         source = RemoteChunkSource(request.server)
-        identity = getattr(source, "policy_identity", None) or {"name": f"server:{request.server}", "path": request.server, "fingerprint": None}
-        return source, identity, getattr(source, "critic_identity", None), getattr(source, "guidance", None), None
+        # What the server runs (policy, critic, guidance) is what this session records.
+        return source, source.policy_identity, source.critic_identity, source.guidance, list(source.camera_keys) or None
 
     from qgf_core.policy import load_policy
 
@@ -460,6 +460,9 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     config = RecordConfig(episodes=request.episodes, seed=seed, replan_every=request.replan_every, timeout_s=request.timeout_s)
     source, policy_id, critic_id, guidance, policy_cameras = _chunk_source(request, seed)
     embodiment, features, robot_type = _embodiment(request, request.video)
+    beta = request.beta if request.server is None else (guidance or {}).get("beta")
+    beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
+    condition = request.condition or (f"qgf-beta{beta:g}" if critic_id is not None else "baseline")
     try:
         recorded = [k.removeprefix("observation.images.") for k in features if k.startswith("observation.images.")]
         if policy_cameras is not None:
@@ -467,8 +470,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
             if missing:
                 raise QGFError(f"The policy needs cameras {missing} but the {embodiment.source} gives {recorded}; name the robot's cameras like the policy's.")
         session = Session(
-            condition=request.condition, policy=policy_id, critic=critic_id,
-            beta=request.beta if critic_id is not None else None, guidance=guidance, seed=seed,
+            condition=condition, policy=policy_id, critic=critic_id, beta=beta, guidance=guidance, seed=seed,
             replan_every=request.replan_every, timeout_s=request.timeout_s, fps=FPS, source=embodiment.source,
             distractor=request.distractor if embodiment.source == "sim" else False,
             extra={k: v for k, v in {"server": request.server, "robot_type": robot_type,
@@ -489,6 +491,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
 
             return record_session(embodiment, source, writer, session, config, on_episode=on_episode)
     finally:
-        close = getattr(embodiment, "close", None)
-        if close is not None:
-            close()
+        for part in (embodiment, source):
+            close = getattr(part, "close", None)
+            if close is not None:
+                close()
