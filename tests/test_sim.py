@@ -250,6 +250,22 @@ def test_bad_config_is_one_clear_error():
         SimConfig(cameras=("top",))
 
 
+def test_gymnasium_env_checker_passes():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    from qgf_core.sim import BottleToBoxEnv
+
+    env = BottleToBoxEnv(SimConfig(image_size=16))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # advice about unnormalised action ranges, not errors
+            check_env(env)  # spaces, seeding determinism, step/reset signatures, render
+    finally:
+        env.close()
+
+
 def test_gym_registration():
     import gymnasium as gym
 

@@ -96,7 +96,12 @@ class BottleToBoxEnv(gym.Env):
         self.observation_space = spaces.Dict(
             {
                 "pixels": spaces.Dict({name: image for name in self.config.cameras}),
-                "agent_pos": spaces.Box(-np.inf, np.inf, (8,), dtype=np.float32),
+                # Joint ranges padded a little: constraint solving lets a joint sit just past its limit.
+                "agent_pos": spaces.Box(
+                    low=np.append(joint_range[:, 0] - 0.1, 0.0).astype(np.float32),
+                    high=np.append(joint_range[:, 1] + 0.1, 1.0).astype(np.float32),
+                    dtype=np.float32,
+                ),
             }
         )
         self._renderer = None
