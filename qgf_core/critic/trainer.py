@@ -206,6 +206,10 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     best = next(row for row in curves if row["epoch"] == selected_epoch)
     ax_val.scatter([selected_epoch], [best["val_td_loss"]], color="red", zorder=3, label=f"selected (epoch {selected_epoch})")
     ax_val.set_xlabel("epoch"), ax_val.set_yscale("log"), ax_val.legend(), ax_val.set_title("validation TD loss")
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in (ax_train, ax_val):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=100)
