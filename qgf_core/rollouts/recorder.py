@@ -123,7 +123,8 @@ class SimEmbodiment:
         self.env.close()
 
 
-def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: int, config: RecordConfig) -> EpisodeResult:
+def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: int, config: RecordConfig,
+                on_frame: Callable[[int, float], None] | None = None) -> EpisodeResult:
     """One episode into the writer's buffer (not saved yet). See the module docstring for the steps."""
     started = time.perf_counter()
     observation = embodiment.reset(seed)
@@ -150,6 +151,8 @@ def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: in
             result.first_motion_frame = frame
         observation, outcome = embodiment.step(action)
         frame += 1
+        if on_frame is not None and frame % config.fps == 0:  # about once per second of episode
+            on_frame(frame, time.perf_counter() - started)
         elapsed = embodiment.clock() - clock_start
         if outcome is not None:
             break
@@ -257,6 +260,7 @@ def record_session(
     session: Session,
     config: RecordConfig,
     on_episode: Callable[[SessionProgress], None] | None = None,
+    on_frame: Callable[[SessionProgress, int, float], None] | None = None,
 ) -> SessionProgress:
     """Record `config.episodes` episodes after those already in the dataset; returns the figures."""
     root = writer.root
@@ -267,7 +271,8 @@ def record_session(
             embodiment.episode_index = index
             seed = episode_seed(config.seed, index) if embodiment.source == "sim" else None
             try:
-                result = run_episode(embodiment, source, writer, seed=episode_seed(config.seed, index), config=config)
+                live = None if on_frame is None else (lambda frames, wall: on_frame(figures, frames, wall))
+                result = run_episode(embodiment, source, writer, seed=episode_seed(config.seed, index), config=config, on_frame=live)
             except BaseException:
                 writer.discard_episode()  # the episode in progress is dropped; saved ones stay
                 raise
@@ -489,7 +494,11 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                 bar.update(task, completed=figures.done,
                            info=f"{figures.successes} successes, {figures.steps_per_s:.0f} steps/s")
 
-            return record_session(embodiment, source, writer, session, config, on_episode=on_episode)
+            def on_frame(figures: SessionProgress, frames: int, wall_s: float) -> None:
+                rate = (figures.steps + frames) / max(figures.wall_s + wall_s, 1e-9)
+                bar.update(task, info=f"{figures.successes} successes, {rate:.0f} steps/s (episode frame {frames})")
+
+            return record_session(embodiment, source, writer, session, config, on_episode=on_episode, on_frame=on_frame)
     finally:
         for part in (embodiment, source):
             close = getattr(part, "close", None)
