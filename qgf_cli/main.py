@@ -98,7 +98,7 @@ def main() -> None:
             raise
         from rich.console import Console
 
-        Console(stderr=True).print(f"[bold red]Error:[/bold red] {message}", highlight=False, markup=True)
+        Console(stderr=True, soft_wrap=True).print(f"[bold red]Error:[/bold red] {message}", highlight=False, markup=True)
         sys.exit(getattr(exc, "exit_code", 2))
 
 
