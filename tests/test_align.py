@@ -143,7 +143,7 @@ def test_table_one(store):
     assert t.train_episodes + t.val_episodes == 4 and t.train_chunks + t.val_chunks == t.chunks == 16
     assert t.train_positive + t.val_positive == 4
     rows = dict(t.table_rows())
-    assert rows["Aligned chunks"] == "16" and rows["Episodes (success/failure)"] == "4 (2/2, 1 timeouts)"
+    assert rows["Aligned chunks"] == "16" and rows["Episodes (success/failure)"] == "4 (2/2, 1 timeout)"
 
 
 def test_plain_lerobot_record_dataset_rebuilds_chunks_from_actions(tmp_path, policy):
@@ -251,3 +251,29 @@ def test_store_reader_train_arrays(store):
         live = train["next_frame"] >= 0
         np.testing.assert_array_equal(train["next_state"][live], s.f["frames/state"][:][train["next_frame"][live]])
         assert (train["next_state"][~live] == 0).all()
+
+
+def test_last_chunk_is_terminal_even_when_its_window_ends_early():
+    from qgf_core.chunks.align import chunk_transitions
+
+    # chunks at 0 and 50 in a 120-frame episode: the one at 50 covers 50..99, but nothing follows it
+    reward, terminal, nxt, forced = chunk_transitions(np.array([0, 50]), 120, success=True)
+    assert terminal.tolist() == [0, 1] and nxt.tolist() == [1, -1] and reward.tolist() == [0, 1] and forced == 1
+    reward, terminal, nxt, forced = chunk_transitions(np.array([0, 25, 50, 75]), 100, success=False)
+    assert terminal.tolist() == [0, 0, 1, 1] and nxt.tolist() == [1, 2, -1, -1] and reward.sum() == 0 and forced == 0
+
+
+def test_cli_align_prints_table_one(raw, tmp_path):
+    from typer.testing import CliRunner
+
+    from qgf_cli.main import app
+
+    out = tmp_path / "cli.h5"
+    result = CliRunner().invoke(app, ["align", str(raw), "--out", str(out), "--val-episodes", "1", "--seed", "5"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    for item in ("Episodes (success/failure)", "Aligned chunks", "Train/validation episodes", "Train/validation chunks",
+                 "Positive-reward chunks"):
+        assert item in result.output
+    assert "4 (2/2, 1 timeout)" in result.output
+    with h5py.File(out) as f:
+        assert int(f.attrs["split_seed"]) == 5 and f["chunks/frame"].shape[0] == 16

@@ -69,7 +69,8 @@ class StoreSummary:
 
     def table_rows(self) -> list[tuple[str, str]]:
         """(item, value) rows in the order of the paper's Table I."""
-        fails = f"{self.failures:,}" + (f", {self.timeouts:,} timeouts" if self.timeouts else "")
+        plural = "" if self.timeouts == 1 else "s"
+        fails = f"{self.failures:,}" + (f", {self.timeouts:,} timeout{plural}" if self.timeouts else "")
         return [
             ("Episodes (success/failure)", f"{self.episodes:,} ({self.successes:,}/{fails})"),
             ("Aligned chunks", f"{self.chunks:,}"),
