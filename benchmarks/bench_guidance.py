@@ -9,9 +9,11 @@ Conditions, timed in interleaved rounds (so drifting machine load hits all of th
   unguided        plain SmolVLA (no critic)
   guided          the paper's configuration (beta 2, clip 1, every step), diagnose_unguided off
   guided+diag     the same plus the unguided reference row for q_unguided (GuidanceConfig's default)
+  guided-last3    the paper's configuration but only the last 3 of 10 flow steps guided
   best-of-4       V-GPS: 4 plain candidates in one batched pass, the critic picks one
 
-Prints a table and the guided/unguided ratios (median of per-condition times); writes
+Prints a table and the guided/unguided ratios (medians of per-chunk process CPU time with one torch
+thread, so other load on a shared machine does not skew them; wall times are in the JSON); writes
 benchmarks/results/guidance.json.
 
     .venv/bin/python benchmarks/bench_guidance.py                # tiny + full (~ a few minutes on 2 CPU cores)
@@ -70,19 +72,25 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> d
         "unguided": (None, None, 1),
         "guided": (GuidanceConfig(beta=2.0, diagnose_unguided=False), critic, 1),
         "guided+diag": (GuidanceConfig(beta=2.0), critic, 1),
+        "guided-last3": (GuidanceConfig(beta=2.0, last_k_steps=3, diagnose_unguided=False), critic, 1),
         "best-of-4": (GuidanceConfig(beta=float("inf"), best_of_n=4, best_of_n_guided=False), critic, 4),
     }
     times: dict[str, list[float]] = {name: [] for name in conditions}
+    cpu: dict[str, list[float]] = {name: [] for name in conditions}
     for round_ in range(warmup + reps):
         for name, (cfg, crit, n) in conditions.items():
             noise = policy.make_noise(n, gen)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=crit)
-            dt = time.perf_counter() - t
+            dt, dc = time.perf_counter() - t, time.process_time() - c
             if round_ >= warmup:
                 times[name].append(dt)
-        print(f"  {label}: round {round_ + 1}/{warmup + reps} " + " ".join(f"{k}={v[-1] * 1e3:.0f}ms" for k, v in times.items() if v), flush=True)
-    med = {k: statistics.median(v) for k, v in times.items()}
+                cpu[name].append(dc)
+        print(f"  {label}: round {round_ + 1}/{warmup + reps} "
+              + " ".join(f"{k}={v[-1] * 1e3:.0f}ms(cpu {cpu[k][-1] * 1e3:.0f})" for k, v in times.items() if v), flush=True)
+    # With one torch thread, process CPU time is the compute a chunk needs, insensitive to other
+    # processes on a shared machine; ratios are taken from it. Wall time is reported beside it.
+    med = {k: statistics.median(v) for k, v in cpu.items()}
     return {
         "policy": label,
         "parameters": sum(p.numel() for p in policy.policy.parameters()),
@@ -90,10 +98,13 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> d
         "token_shape": list(policy.token_shape),
         "num_steps": policy.num_steps,
         "reps": reps,
-        "median_s": med,
-        "all_s": times,
+        "median_cpu_s": med,
+        "median_wall_s": {k: statistics.median(v) for k, v in times.items()},
+        "all_cpu_s": cpu,
+        "all_wall_s": times,
         "ratio_guided_vs_unguided": med["guided"] / med["unguided"],
         "ratio_guided_diag_vs_unguided": med["guided+diag"] / med["unguided"],
+        "ratio_guided_last3_vs_unguided": med["guided-last3"] / med["unguided"],
         "ratio_best_of_4_vs_unguided": med["best-of-4"] / med["unguided"],
     }
 
@@ -104,6 +115,7 @@ def main() -> None:
     ap.add_argument("--reps-tiny", type=int, default=10, help="timed rounds for the tiny policy")
     ap.add_argument("--reps-full", type=int, default=2, help="timed rounds for the full architecture (~5-10 s per chunk on CPU)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: no oversubscription on a shared machine)")
+    ap.add_argument("--skip-tiny", action="store_true", help="skip the tiny policy")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "guidance.json")
     args = ap.parse_args()
 
@@ -124,15 +136,16 @@ def main() -> None:
     from qgf_core.policy import FrozenPolicy, build_tiny_policy, load_policy, make_smolvla
     from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES
 
-    with tempfile.TemporaryDirectory() as tmp:
-        t = time.perf_counter()
-        path = build_tiny_policy(Path(tmp) / "tiny", seed=0)
-        t_build = time.perf_counter() - t
-        t = time.perf_counter()
-        tiny = load_policy(path, device="cpu")
-        t_load = time.perf_counter() - t
-    result["tiny_build_s"], result["tiny_load_s"] = t_build, t_load
-    result["policies"].append(bench_policy("tiny", tiny, args.reps_tiny, warmup=2))
+    if not args.skip_tiny:
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            path = build_tiny_policy(Path(tmp) / "tiny", seed=0)
+            t_build = time.perf_counter() - t
+            t = time.perf_counter()
+            tiny = load_policy(path, device="cpu")
+            t_load = time.perf_counter() - t
+        result["tiny_build_s"], result["tiny_load_s"] = t_build, t_load
+        result["policies"].append(bench_policy("tiny", tiny, args.reps_tiny, warmup=2))
 
     if not args.skip_full:
         t = time.perf_counter()
@@ -142,12 +155,14 @@ def main() -> None:
     result["machine"]["load_average_end"] = os.getloadavg()
 
     print()
-    print(f"{'policy':<44} {'params':>9} {'unguided':>10} {'guided':>10} {'g+diag':>10} {'best-of-4':>10} {'guided/ung':>10} {'g+diag/ung':>10}")
+    print("median process CPU time per chunk (1 torch thread):")
+    print(f"{'policy':<44} {'params':>9} {'unguided':>10} {'guided':>10} {'g+diag':>10} {'last3':>10} {'best-of-4':>10} {'guided/ung':>10} {'g+diag/ung':>10} {'last3/ung':>10} {'bo4/ung':>10}")
     for r in result["policies"]:
-        m = r["median_s"]
+        m = r["median_cpu_s"]
         print(f"{r['policy']:<44} {r['parameters'] / 1e6:>8.1f}M {m['unguided'] * 1e3:>8.0f}ms {m['guided'] * 1e3:>8.0f}ms "
-              f"{m['guided+diag'] * 1e3:>8.0f}ms {m['best-of-4'] * 1e3:>8.0f}ms {r['ratio_guided_vs_unguided']:>10.3f} "
-              f"{r['ratio_guided_diag_vs_unguided']:>10.3f}")
+              f"{m['guided+diag'] * 1e3:>8.0f}ms {m['guided-last3'] * 1e3:>8.0f}ms {m['best-of-4'] * 1e3:>8.0f}ms "
+              f"{r['ratio_guided_vs_unguided']:>10.3f} {r['ratio_guided_diag_vs_unguided']:>10.3f} "
+              f"{r['ratio_guided_last3_vs_unguided']:>10.3f} {r['ratio_best_of_4_vs_unguided']:>10.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp_out = args.out.with_suffix(".json.tmp")
     tmp_out.write_text(json.dumps(result, indent=2))

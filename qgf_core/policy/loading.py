@@ -78,9 +78,9 @@ def _hub_snapshot(repo_id: str) -> Path:
 
         offline = " (HF_HUB_OFFLINE is set)" if constants.HF_HUB_OFFLINE else ""
         raise QGFError(
-            f"Could not get policy {repo_id!r} from the Hugging Face hub{offline}: it is not in the local cache and "
-            f"the hub is unreachable or has no such repo ({type(exc).__name__}); connect to the network, or pass a local "
-            f"checkpoint directory."
+            f"Policy {repo_id!r} is not a local directory and could not be fetched from the Hugging Face hub{offline}: "
+            f"it is not in the local cache and the hub is unreachable or has no such repo ({type(exc).__name__}); "
+            f"connect to the network, or pass an existing checkpoint directory."
         ) from None
 
 
