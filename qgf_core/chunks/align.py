@@ -86,11 +86,14 @@ def find_datasets(paths: list[Path]) -> list[Path]:
 def open_dataset(path: Path):
     """LeRobotDataset read from disk only (never the hub), decoding videos with PyAV as uint8."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.utils import CompatibilityError
 
     if not is_dataset_dir(path):
         raise QGFError(f"{path} is not a LeRobotDataset (no meta/info.json); pass a directory written by `qgf record` or `lerobot-record`.")
     try:
         return LeRobotDataset(repo_id=f"local/{path.name}", root=path, return_uint8=True, video_backend="pyav")
+    except CompatibilityError as exc:  # another LeRobotDataset codebase version (lerobot says which and how to convert)
+        raise QGFError(f"{path} is a LeRobotDataset of another format version: {str(exc).strip().splitlines()[0]}") from None
     except (OSError, ValueError, KeyError) as exc:
         raise QGFError(f"Could not read the LeRobotDataset in {path} ({exc.__class__.__name__}: {str(exc).splitlines()[0]}).") from None
 

@@ -35,7 +35,7 @@ def _open_h5(path: Path, mode: str):
     """h5py.File, with a missing or non-HDF5 file turned into one sentence."""
     h5py = _import_h5py()
     path = Path(path)
-    if mode == "r" and not path.exists():
+    if not path.exists():
         raise QGFError(f"Chunk store {path} does not exist; create it with `qgf align`.")
     try:
         return h5py.File(path, mode)
