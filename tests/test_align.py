@@ -259,6 +259,9 @@ def test_last_chunk_is_terminal_even_when_its_window_ends_early():
     # chunks at 0 and 50 in a 120-frame episode: the one at 50 covers 50..99, but nothing follows it
     reward, terminal, nxt, forced = chunk_transitions(np.array([0, 50]), 120, success=True)
     assert terminal.tolist() == [0, 1] and nxt.tolist() == [1, -1] and reward.tolist() == [0, 1] and forced == 1
+    # the window's edge: a chunk at 50 covers frames 50..99 exactly (last frame 99 inside, 100 outside)
+    assert chunk_transitions(np.array([50, 60]), 100, success=True)[1].tolist() == [1, 1]
+    assert chunk_transitions(np.array([50, 60]), 101, success=True)[1].tolist() == [0, 1]
     reward, terminal, nxt, forced = chunk_transitions(np.array([0, 25, 50, 75]), 100, success=False)
     assert terminal.tolist() == [0, 0, 1, 1] and nxt.tolist() == [1, 2, -1, -1] and reward.sum() == 0 and forced == 0
 
