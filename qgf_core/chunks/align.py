@@ -272,7 +272,10 @@ def resolve_policy(policy, sessions: dict[Path, Any], datasets: list[Path]):
             raise QGFError("The datasets were recorded with different policies; align each policy's datasets into its own file.")
         first = next(iter(recorded.values()))
         spec = first.get("path") or first.get("name")
-        policy = _load_policy(spec, hint="pass --policy with its checkpoint directory")
+        try:
+            policy = _load_policy(spec, hint="pass --policy with its checkpoint directory")
+        except QGFError as exc:  # e.g. recorded on another machine: say which policy is needed
+            raise QGFError(f"{exc} (The datasets were recorded with policy {first.get('name')!r}; pass --policy with its checkpoint.)") from None
     elif isinstance(policy, (str, Path)):
         policy = _load_policy(str(policy), hint="pass a SmolVLA checkpoint directory")
     fingerprint = policy.identity.get("fingerprint")
