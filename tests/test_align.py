@@ -280,3 +280,13 @@ def test_cli_align_prints_table_one(raw, tmp_path):
     assert "4 (2/2, 1 timeout)" in result.output
     with h5py.File(out) as f:
         assert int(f.attrs["split_seed"]) == 5 and f["chunks/frame"].shape[0] == 16
+
+
+def test_recorded_policy_missing_on_this_machine_names_it(tmp_path, policy):
+    from qgf_core.chunks.align import align
+
+    moved = dict(policy.identity, path=str(tmp_path / "gone" / "smolvla"))
+    raw = make_recording(tmp_path / "elsewhere", [(30, "success"), (30, "failure")], policy=moved)
+    with pytest.raises(QGFError, match=r"gone/smolvla does not exist.*recorded with policy 'tiny_stats_smolvla'; pass --policy"):
+        align([raw], tmp_path / "c.h5")
+    assert align([raw], tmp_path / "c.h5", policy=policy).table.episodes == 2  # same fingerprint: accepted
