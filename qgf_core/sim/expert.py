@@ -1,7 +1,7 @@
 """`ScriptedExpert`: Cartesian waypoints for the grip site turned into joint targets by damped least
 squares IK on mujoco's site Jacobian (`mj_jacSite`).
 
-Waypoints: above the bottle, down around it, close, lift, over the box, lower, open, back up. Each
+Waypoints: straight up to a safe height, above the bottle, down around it, close, lift, over the box, lower, open, back up. Each
 control step moves a Cartesian target a bounded distance toward the current waypoint and solves for
 joint targets on a kinematic copy of the arm (the commanded posture, not the lagging measured one),
 so the actions are smooth joint position targets of the env's own 8-d action space. The gripper
@@ -41,7 +41,7 @@ class ExpertConfig:
 class ScriptedExpert:
     """Reads the env's true state and returns 8-d actions (7 joint targets + gripper command)."""
 
-    PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+    PHASES = ("rise", "approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
 
     def __init__(self, env: BottleToBoxEnv, config: ExpertConfig | None = None):
         self.env = env
@@ -57,9 +57,10 @@ class ScriptedExpert:
 
     def reset(self) -> None:
         """Start a new episode from the env's current (just reset) state."""
-        self.phase = "approach"
+        self.phase = "rise"
         self.q_cmd = self.env.joint_positions()
         self.target = self._site_position(self.q_cmd)
+        self._start = self.target.copy()
         self.gripper = 0.0
         self._phase_steps = 0
         self._grasp_xy = None
@@ -104,6 +105,9 @@ class ScriptedExpert:
         release_z = 0.01 + c.drop_height_m + grasp_z  # box floor is 1 cm thick
         xy = bottle[:2] if self._grasp_xy is None else self._grasp_xy
         return {
+            # Straight up first: moving sideways at the start height could sweep the fingers into a
+            # bottle placed close to the robot.
+            "rise": (np.r_[self._start[:2], max(self._start[2], grasp_z + c.approach_height_m)], c.speed_m_s, 0.0),
             "approach": (np.r_[bottle[:2], grasp_z + c.approach_height_m], c.speed_m_s, 0.0),
             "descend": (np.r_[bottle[:2], grasp_z], c.descend_speed_m_s, 0.0),
             "close": (self.target, c.speed_m_s, 1.0),
