@@ -30,6 +30,7 @@ class BottleToBoxEnvConfig(EnvConfig):
     perturbations: list[str] = field(default_factory=list)  # "distractor", "lighting", "table_texture"
     bottle_jitter_m: float = 0.04  # bottle placement variation (m)
     box_jitter_m: float = 0.04  # box placement variation (m)
+    bottle_size_jitter: float = 0.0  # bottle radius and height scaled by 1 +- this per episode
     features: dict[str, PolicyFeature] = field(default_factory=dict)  # filled from image_size
     features_map: dict[str, str] = field(default_factory=dict)  # env keys -> policy feature keys
 
@@ -69,6 +70,7 @@ class BottleToBoxEnvConfig(EnvConfig):
             perturbations=tuple(self.perturbations),
             bottle_jitter_m=self.bottle_jitter_m,
             box_jitter_m=self.box_jitter_m,
+            bottle_size_jitter=self.bottle_size_jitter,
         )
 
     @property
