@@ -40,7 +40,7 @@ def _open_h5(path: Path, mode: str):
     try:
         return h5py.File(path, mode)
     except OSError as exc:
-        if "lock" in str(exc).lower():  # HDF5 file locking: another process has it open for writing
+        if "unable to lock file" in str(exc).lower():  # HDF5 file locking: another process has it open for writing
             raise QGFError(f"{path} is open in another process (qgf extract, train or align?); wait for it to finish and retry.") from None
         raise SchemaMismatch(
             f"{path} is not a readable HDF5 file ({exc.__class__.__name__}: {str(exc).splitlines()[0]}); "
