@@ -21,7 +21,7 @@ import numpy as np
 from qgf_core.chunks.schema import SCHEMA_NAME, SCHEMA_VERSION, TRAIN, VAL, check_schema, read_json_attr
 from qgf_core.errors import QGFError, SchemaMismatch
 
-IMAGE_GZIP_LEVEL = 4  # measured in benchmarks/bench_chunks.py: level 4 keeps align well above 100 frames/s
+IMAGE_GZIP_LEVEL = 4  # h5py's default level; per-frame chunks keep random access to one frame cheap
 SPLIT_NAMES = {TRAIN: "train", VAL: "validation"}
 
 
