@@ -292,24 +292,34 @@ def _render_in_fresh_process(**env_vars) -> tuple[str, float]:
 
     code = (
         "from qgf_core.sim import BottleToBoxEnv, SimConfig; e = BottleToBoxEnv(SimConfig(image_size=16));"
-        "o, _ = e.reset(seed=0); e.close(); import os; print(os.environ['MUJOCO_GL'], o['pixels']['body'].std())"
+        "o, _ = e.reset(seed=0); e.close(); import os, hashlib; b = o['pixels']['body'];"
+        "print(os.environ['MUJOCO_GL'], b.std(), hashlib.sha256(b.tobytes() + o['agent_pos'].tobytes()).hexdigest())"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env.update(env_vars)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    backend, std = out.stdout.split()
-    return backend, float(std)
+    backend, std, digest = out.stdout.split()
+    return backend, float(std), digest
 
 
 def test_backend_is_chosen_automatically_and_falls_back_to_osmesa():
-    backend, std = _render_in_fresh_process()
+    import hashlib
+
+    from qgf_core.sim import BottleToBoxEnv
+
+    backend, std, digest = _render_in_fresh_process()
     assert backend == "egl" and std > 0
+    if os.environ["MUJOCO_GL"] == "egl":  # same seed, same backend: the same image in another process
+        env = BottleToBoxEnv(SimConfig(image_size=16))
+        obs, _ = env.reset(seed=0)
+        env.close()
+        assert hashlib.sha256(obs["pixels"]["body"].tobytes() + obs["agent_pos"].tobytes()).hexdigest() == digest
     # glvnd without any EGL vendor library: EGL really fails, so OSMesa must take over.
-    backend, std = _render_in_fresh_process(__EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent/egl_vendor.json")
+    backend, std, _ = _render_in_fresh_process(__EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent/egl_vendor.json")
     assert backend == "osmesa" and std > 0
     # A stale PYOPENGL_PLATFORM from a parent that used EGL does not break an explicit choice.
-    backend, std = _render_in_fresh_process(MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="egl")
+    backend, std, _ = _render_in_fresh_process(MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="egl")
     assert backend == "osmesa" and std > 0
 
 
