@@ -65,8 +65,19 @@ def command(
     else:
         console.print(f"reusing demonstrations in {demos}")
     train_cfg = TrainConfig(steps=steps, seed=seed)
+    import subprocess
+
+    from qgf_core import __version__
+
+    try:  # the code that made the demonstrations matters as much as the seed
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                                cwd=Path(__file__).parent).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
     provenance = {
         "command": "qgf " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "qgf_version": __version__,
+        "git_commit": commit,
         "demo_config": vars(demo_cfg),
     }
     with progress(console) as bar:
