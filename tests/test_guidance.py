@@ -176,7 +176,7 @@ def test_best_of_n_returns_the_critic_favourite(setup, guided):
     cfg = GuidanceConfig(beta=2.0, best_of_n=n, best_of_n_guided=guided)
     out = policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=critic)
     d = out.diagnostics
-    assert d.best_scores.shape == (B, n) and out.chunk.shape == (B, 50, 8)
+    assert d.best_scores.shape == (B, n) and out.chunk.shape == (B, 50, 8) and out.tokens.shape == (B, 128, 64)
     torch.testing.assert_close(d.q_guided, d.best_scores.max(dim=1).values)
     torch.testing.assert_close(critic(None, None, out.chunk), d.q_guided, rtol=1e-5, atol=1e-4)
     assert torch.equal(out.noise, noise.view(B, n, 50, 32)[torch.arange(B), d.best_index])
