@@ -83,6 +83,9 @@ def main() -> None:
     debug = "--debug" in sys.argv
     # lerobot saves episodes through `datasets`, whose per-episode "Map" bars would bury our progress bars.
     os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
+    import warnings
+
+    warnings.filterwarnings("ignore", message="Cannot enable progress bars")  # lerobot asks; the variable wins
     try:
         app()
     except KeyboardInterrupt:

@@ -25,6 +25,8 @@ class DemoPlan:
     epochs: int  # critic training epochs
     timeout_s: float  # the paper's clock per episode (180 s in the paper)
     betas: tuple[float, ...]  # guided conditions to evaluate (the first is the main one)
+    critic_dim_model: int | None = None  # critic width override (None: the paper's 256)
+    critic_layers: int | None = None  # critic depth override (None: the paper's 3)
     critic_seed: int = 0  # seeds of the critic's rollouts start here
     eval_seed: int = 100_000  # evaluation seeds start here: never used for the critic's data
 
@@ -42,7 +44,9 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
          "--seed", str(plan.critic_seed), *t, *d, *extra_record],
         ["align", str(root / "raw" / "critic-rollouts"), "--out", str(root / "chunks.h5"), *d],
         ["extract", str(root / "chunks.h5"), *d],
-        ["train", str(root / "chunks.h5"), "--epochs", str(plan.epochs), "--name", "demo-critic", *d],
+        ["train", str(root / "chunks.h5"), "--epochs", str(plan.epochs), "--name", "demo-critic", *d,
+         *(["--dim-model", str(plan.critic_dim_model)] if plan.critic_dim_model else []),
+         *(["--layers", str(plan.critic_layers)] if plan.critic_layers else [])],
         ["record", "--episodes", str(plan.eval_episodes), "--name", "eval-baseline", "--condition", "baseline",
          "--seed", str(plan.eval_seed), *t, *d, *extra_record],
     ]
@@ -70,6 +74,8 @@ def command(
     eval_episodes: Annotated[Optional[int], typer.Option("--eval-episodes", help="Override: episodes per evaluation condition.", show_default=False)] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", help="Override: critic training epochs.", show_default=False)] = None,
     timeout_s: Annotated[Optional[float], typer.Option("--timeout-s", help="Override: episode clock in seconds of simulated time.", show_default=False)] = None,
+    critic_dim_model: Annotated[Optional[int], typer.Option("--critic-dim-model", help="Override: critic width (the paper's is 256).", show_default=False)] = None,
+    critic_layers: Annotated[Optional[int], typer.Option("--critic-layers", help="Override: critic Transformer layers (the paper's is 3).", show_default=False)] = None,
     policy: Annotated[Optional[str], typer.Option("--policy", help="Policy checkpoint (default: the shipped simulator policy).", show_default=False)] = None,
     fresh: Annotated[bool, typer.Option("--fresh", help="Delete the data directory first (otherwise it must not exist).")] = False,
 ) -> None:
@@ -90,7 +96,8 @@ def command(
 
     console = Console()
     plan = FULL if full else QUICK
-    overrides = {k: v for k, v in dict(critic_episodes=critic_episodes, eval_episodes=eval_episodes, epochs=epochs, timeout_s=timeout_s).items() if v is not None}
+    overrides = {k: v for k, v in dict(critic_episodes=critic_episodes, eval_episodes=eval_episodes, epochs=epochs, timeout_s=timeout_s,
+                                            critic_dim_model=critic_dim_model, critic_layers=critic_layers).items() if v is not None}
     plan = dataclasses.replace(plan, **overrides)
     if data_dir.exists() and any(data_dir.iterdir()):
         if not fresh:
