@@ -13,7 +13,7 @@ from qgf_cli.options import DataDirOpt
 
 
 def command(
-    episodes: Annotated[int, typer.Option("--episodes", help="Expert demonstrations to record.")] = 100,
+    episodes: Annotated[int, typer.Option("--episodes", help="Expert demonstrations to record (15 made the shipped policy).")] = 15,
     steps: Annotated[int, typer.Option("--steps", help="Training steps (batch 32).")] = 3000,
     demos: Annotated[Optional[Path], typer.Option("--demos", help="Demonstration dataset dir (default: data/demos/expert-<episodes>); reused if it exists.", show_default=False)] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Checkpoint dir (default: data/base_policy).", show_default=False)] = None,
@@ -30,7 +30,7 @@ def command(
     Uses lerobot's own SmolVLA flow-matching loss (`SmolVLAPolicy.forward`). The checkpoint records
     the exact command, seeds and data that produced it (qgf_base_policy.json).
 
-    Example: [bold]qgf sim train-base --episodes 100 --steps 3000 --ship[/bold]
+    Example: [bold]qgf sim train-base --episodes 15 --steps 3000 --ship[/bold] (how the shipped policy was made)
     """
     import shutil
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 @dataclass
 class DemoConfig:
-    episodes: int = 100  # scripted-expert demonstrations to record
+    episodes: int = 15  # scripted-expert demonstrations (15 gives the shipped, imperfect policy; 20 gave 67.5%)
     seed: int = 10_000  # first episode seed (evaluation seeds start elsewhere, see `qgf record --seed`)
     workers: int = 2  # simulator processes recording in parallel
     image_size: int = 64  # camera resolution (the policy's VLM image size)
@@ -38,7 +38,7 @@ class TrainConfig:
     seed: int = 0  # torch seed for init, data order and flow noise
     num_workers: int = 0  # DataLoader workers (0: in-process; the two cores are busy with the model)
     log_every: int = 50  # steps between progress-bar loss updates
-    threads: int = 1  # torch CPU threads (1 is fastest when anything else shares the two cores)
+    threads: int = 2  # torch CPU threads (use 1 when something else shares the two cores)
 
 
 @dataclass
