@@ -18,7 +18,7 @@ TRAIN_ARGS=${TRAIN_ARGS:-}                   # e.g. "--dim-model 128 --layers 2"
 POLICY_ARGS=${POLICY_ARGS:-}                 # e.g. "--policy path/to/checkpoint" (default: shipped policy)
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
 
-run() { echo "+ qgf $*"; $QGF "$@"; }
+run() { echo "+ qgf $*" >&2; $QGF "$@"; }
 # pair NAME CONDITION EPISODES SEED [record args...]: two processes, seeds SEED.. and SEED+EPISODES/2..
 pair() {
   local name=$1 cond=$2 n=$3 seed=$4; shift 4

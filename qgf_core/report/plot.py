@@ -54,7 +54,9 @@ def plot_report(report: Report, path: str | os.PathLike) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
+        from qgf_core.rollouts.files import publish
+
+        publish(tmp, path)
     finally:
         plt.close(fig)
         if os.path.exists(tmp):
