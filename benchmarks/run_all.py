@@ -31,6 +31,43 @@ def run(script: str, *args: str) -> dict | None:
     return json.loads(out.read_text()) if rc == 0 and out.exists() else None
 
 
+def _get(d, *keys):
+    for k in keys:
+        if d is None:
+            return None
+        d = d[k] if isinstance(d, dict) and k in d else (d[k] if isinstance(d, list) and isinstance(k, int) and k < len(d) else None)
+    return d
+
+
+def _fmt(x, unit="", digits=2):
+    return "n/a" if x is None else f"{x:.{digits}f}{unit}"
+
+
+def headline(r: dict) -> list[tuple[str, str]]:
+    """The ratios and rates the issues ask for, pulled from each benchmark's JSON."""
+    rows = []
+    for pol in _get(r, "guidance", "policies") or []:
+        rows.append((f"guided / unguided chunk latency, {pol.get('policy')} policy (CPU time)", _fmt(pol.get("ratio_guided_vs_unguided"), "x")))
+        rows.append((f"  + unguided reference for diagnostics, {pol.get('policy')}", _fmt(pol.get("ratio_guided_diag_vs_unguided"), "x")))
+        for key, val in pol.items():
+            if key.startswith("ratio_") and "best" in key:
+                rows.append((f"  {key.removeprefix('ratio_')}, {pol.get('policy')}", _fmt(val, "x")))
+    rows.append(("simulator control steps/s, expert, 2 cameras", _fmt(_get(r, "sim", "default", "control_steps_per_s"), "", 1)))
+    base, guided = _get(r, "record", "summary", "baseline"), _get(r, "record", "summary", "qgf-beta2")
+    if base and guided:
+        rows.append(("record ms per frame, baseline / guided", f"{base['wall_ms_per_frame']:.1f} / {guided['wall_ms_per_frame']:.1f} ms"))
+    rows.append(("align frames/s", _fmt(_get(r, "chunks", "align", "frames_per_s"), "", 1)))
+    rows.append(("extract frames/s (tiny policy)", _fmt(_get(r, "chunks", "extract", "frames_per_s"), "", 1)))
+    for run in _get(r, "train", "runs") or []:
+        for res in run.get("results", []) if isinstance(run.get("results"), list) else []:
+            shape = res.get("token_shape") or res.get("tokens")
+            rows.append((f"train examples/s, paper critic, tokens {shape}", _fmt(res.get("examples_per_s"), "", 2)))
+    for name, res in (_get(r, "serve", "results") or {}).items():
+        rows.append((f"serve p50 / p95, {name}", f"{res['p50_ms']:.0f} / {res['p95_ms']:.0f} ms"))
+    rows.append(("serve guided / frozen p50", _fmt(_get(r, "serve", "ratios", "guided_over_frozen_p50"), "x")))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="skip the full smolvla_base architecture; fewer repetitions")
@@ -47,13 +84,9 @@ def main() -> None:
         "serve": run("bench_serve.py", "--requests", "5" if args.quick else "20"),
     }
     (RESULTS / "all.json").write_text(json.dumps(results, indent=2) + "\n")
-    print("\n==== summary (each script printed its own table above) ====")
-    for name, value in results.items():
-        if isinstance(value, dict) and name not in ("machine",):
-            keys = ", ".join(list(value)[:8])
-            print(f"{name:>9}: {keys}")
-        elif value is None:
-            print(f"{name:>9}: FAILED (see its output above)")
+    print("\n==== headline figures, this machine, one run ====")
+    for label, value in headline(results):
+        print(f"  {label:<58} {value}")
     print(f"\nwritten: {RESULTS / 'all.json'}")
 
 
