@@ -31,7 +31,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-        from qgf_core.rollouts.files import publish
+        from qgf_core.files import publish
 
         publish(tmp, path)
     except BaseException:

@@ -381,36 +381,11 @@ def save_policy(policy, preprocessor, postprocessor, out_dir: str | Path) -> Pat
     return out
 
 
-def build_tiny_policy(
-    out_dir: str | Path,
-    *,
-    image_size: int = 64,
-    patch_size: int = 8,
-    cameras: tuple[str, ...] = ("body", "wrist"),
-    state_dim: int = 8,
-    action_dim: int = 8,
-    text_hidden: int = 64,
-    text_layers: int = 4,
-    text_heads: int = 4,
-    text_kv_heads: int = 2,
-    vision_hidden: int = 32,
-    vision_layers: int = 2,
-    vision_heads: int = 2,
-    scale_factor: int = 1,
-    expert_width_multiplier: float = 0.75,
-    num_steps: int = 10,
-    dataset_stats: Mapping[str, Mapping[str, Any]] | None = None,
-    seed: int = 0,
-) -> Path:
+def build_tiny_policy(out_dir: str | Path, **sizes: Any) -> Path:
     """Build the tiny offline SmolVLA (random weights) and save a complete checkpoint to `out_dir`.
 
-    Works with HF_HUB_OFFLINE=1. See `make_tiny_smolvla` for the sizes; returns `out_dir`.
+    Works with HF_HUB_OFFLINE=1. `sizes` are `make_tiny_smolvla`'s keyword arguments (image_size,
+    patch_size, text_hidden, ..., dataset_stats, seed); returns `out_dir`.
     """
-    policy, pre, post = make_tiny_smolvla(
-        image_size=image_size, patch_size=patch_size, cameras=cameras, state_dim=state_dim,
-        action_dim=action_dim, text_hidden=text_hidden, text_layers=text_layers, text_heads=text_heads,
-        text_kv_heads=text_kv_heads, vision_hidden=vision_hidden, vision_layers=vision_layers,
-        vision_heads=vision_heads, scale_factor=scale_factor, expert_width_multiplier=expert_width_multiplier,
-        num_steps=num_steps, dataset_stats=dataset_stats, seed=seed,
-    )
+    policy, pre, post = make_tiny_smolvla(**sizes)
     return save_policy(policy, pre, post, out_dir)

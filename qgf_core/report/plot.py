@@ -54,7 +54,7 @@ def plot_report(report: Report, path: str | os.PathLike) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, format="png")
-        from qgf_core.rollouts.files import publish
+        from qgf_core.files import publish
 
         publish(tmp, path)
     finally:

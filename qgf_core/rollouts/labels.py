@@ -13,7 +13,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from qgf_core.errors import QGFError
-from qgf_core.rollouts.files import write_json_atomic
+from qgf_core.files import write_json_atomic
 
 LABELS_FILE = "qgf_labels.json"
 LABELS_FORMAT = "qgf-labels"

@@ -26,7 +26,7 @@ import numpy as np
 
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS, rollout_frame
-from qgf_core.rollouts.files import write_json_atomic
+from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import set_label
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource

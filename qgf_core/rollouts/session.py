@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from qgf_core.errors import QGFError
-from qgf_core.rollouts.files import write_json_atomic
+from qgf_core.files import write_json_atomic
 
 SESSION_FILE = "qgf_session.json"
 SESSION_FORMAT = "qgf-session"

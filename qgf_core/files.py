@@ -1,4 +1,4 @@
-"""Atomic JSON files beside a dataset: write to a temp file in the same folder, then rename."""
+"""Atomic writes used by every step (sessions, labels, critics, plots): write to a temp file in the same folder, then rename."""
 
 from __future__ import annotations
 
