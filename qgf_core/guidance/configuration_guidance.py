@@ -33,7 +33,7 @@ class GuidanceConfig:
     diagnose_unguided: bool = True  # also sample the unguided chunk from the same noise, in the same batch, for q_unguided
 
     def __post_init__(self) -> None:
-        if not (self.beta > 0):
+        if not (self.beta > 0):  # also refuses NaN
             raise QGFError(f"Guidance beta must be > 0 (got {self.beta}); use inf to disable guidance.")
         if self.clip_norm is not None and not (self.clip_norm > 0):
             raise QGFError(f"Guidance clip_norm must be > 0 or None (got {self.clip_norm}).")
@@ -60,6 +60,7 @@ class GuidanceConfig:
         """True when best-of-N selection runs."""
         return self.enabled and self.best_of_n > 1
 
+
     def to_dict(self) -> dict:
         """JSON-friendly form (inf beta as the string "inf"), as sessions and critics record it."""
         d = asdict(self)
@@ -73,3 +74,11 @@ class GuidanceConfig:
         if isinstance(d.get("beta"), str):
             d["beta"] = float(d["beta"])
         return cls(**d)
+
+
+def candidates_per_observation(guidance: "GuidanceConfig | None", has_critic: bool) -> int:
+    """Noise rows sampled per observation: best_of_n when a critic selects among candidates, else 1.
+
+    The one place this is decided; the sampler, the recorder and the server all ask here.
+    """
+    return guidance.best_of_n if (guidance is not None and has_critic and guidance.selects) else 1

@@ -27,7 +27,7 @@ import torch
 from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
 from torch import Tensor
 
-from qgf_core.guidance.configuration_guidance import GuidanceConfig
+from qgf_core.guidance.configuration_guidance import GuidanceConfig, candidates_per_observation
 
 Critic = Callable[[Tensor, Tensor, Tensor], Tensor]
 """critic(state (B, S), tokens (B, N, D), actions (B, 50, A)) -> (B,) or (B, K)."""
@@ -125,6 +125,41 @@ class GuidanceDiagnostics:
     guided_steps: list[bool]
     best_scores: Tensor | None = None
     best_index: Tensor | None = None
+
+    def chunk_record(self, row: int = 0) -> dict:
+        """The one per-chunk diagnostics schema (JSON-friendly), for observation `row`.
+
+        Both `qgf record` (qgf_guidance.json) and `qgf serve` (the chunk log and the diagnostics sent
+        with each chunk) store exactly this: summary figures plus the per-flow-step series.
+        """
+
+        def first(x):
+            if x is None:
+                return None
+            value = float(x[row])
+            return value if math.isfinite(value) else None
+
+        q_u, q_g = first(self.q_unguided), first(self.q_guided)
+        grad = self.grad_norm[:, row]
+        guided_grad = grad[~torch.isnan(grad)]
+        return {
+            "guided": bool(self.guided),
+            "beta": self.beta if math.isfinite(self.beta) else "inf",
+            "q_unguided": q_u,
+            "q_guided": q_g,
+            "delta_q": (q_g - q_u) if (q_u is not None and q_g is not None) else None,
+            "q_members": self.q_members[row].tolist() if self.q_members is not None else None,
+            "grad_norm_mean": float(guided_grad.mean()) if guided_grad.numel() else None,
+            "clipped_steps": int(self.clipped[:, row].sum()),
+            "correction_norm_mean": float(self.correction_norm[:, row].mean()),
+            "best_index": int(self.best_index[row]) if self.best_index is not None else None,
+            "best_scores": self.best_scores[row].tolist() if self.best_scores is not None else None,
+            # per flow step (step 0 is t = 1.0); NaN gradient norms (unguided steps) become None
+            "grad_norm": [None if not math.isfinite(v) else v for v in grad.tolist()],
+            "clipped": [bool(v) for v in self.clipped[:, row].tolist()],
+            "gate_m": self.gate_m[:, row].tolist(),
+            "correction_norm": self.correction_norm[:, row].tolist(),
+        }
 
     def to_dict(self) -> dict:
         """JSON-friendly (lists of floats; inf beta as "inf")."""
@@ -328,7 +363,7 @@ def guided_sample(
     num_steps = policy.config.num_steps
     n_obs = state.shape[0]
     use_guidance = critic is not None and config is not None and config.enabled
-    n_cand = config.best_of_n if use_guidance and config.selects else 1
+    n_cand = candidates_per_observation(config, critic is not None)
     if noise.shape[0] != n_obs * n_cand:
         raise ValueError(f"noise has {noise.shape[0]} rows; expected {n_obs} observations x {n_cand} candidates.")
     corrects = use_guidance and config.corrects_velocity and (n_cand == 1 or config.best_of_n_guided)

@@ -8,6 +8,7 @@ connector during that same pass, so they cost nothing extra.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor
 
 from qgf_core.errors import QGFError
-from qgf_core.guidance.configuration_guidance import GuidanceConfig
+from qgf_core.guidance.configuration_guidance import GuidanceConfig, candidates_per_observation
 from qgf_core.guidance.modeling_guidance import Critic, GuidanceDiagnostics, guided_sample, install
 from qgf_core.policy.tiny import DEFAULT_TASK
 
@@ -43,6 +44,26 @@ class ChunkResult:
     tokens: Tensor
     noise: Tensor
     diagnostics: GuidanceDiagnostics | None
+
+
+@dataclass
+class SampledChunk:
+    """One chunk for one observation, as the recorder executes it and the server returns it.
+
+    actions: (50, A) float32 in robot units (what is executed); chunk: (50, A) float32 normalized
+    (what is stored and later aligned); diagnostics: `GuidanceDiagnostics.chunk_record()` (the one
+    schema) when a critic was given, else None; timing: milliseconds of each stage.
+    """
+
+    actions: np.ndarray
+    chunk: np.ndarray
+    diagnostics: dict | None
+    timing: dict
+
+
+def _sync(device) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def _find_step(pipeline, cls_name: str):
@@ -174,10 +195,47 @@ class FrozenPolicy:
             the critic alone scores the unguided chunk in `diagnostics`.
         """
         state = self.batch_state(batch)
-        n_cand = guidance.best_of_n if (guidance is not None and critic is not None and guidance.selects) else 1
+        n_cand = candidates_per_observation(guidance, critic is not None)
         noise = self._prepare_noise(noise, state.shape[0] * n_cand, generator)
         out = guided_sample(self.policy, batch, noise, state, critic=critic, config=guidance)
         return ChunkResult(out.chunk, state, out.tokens, out.noise, out.diagnostics)
+
+    def sample_chunk(
+        self,
+        observation: dict,
+        generator: torch.Generator | None = None,
+        *,
+        critic: Critic | None = None,
+        guidance: GuidanceConfig | None = None,
+        task: str | None = None,
+        noise_scale: float = 1.0,
+    ) -> SampledChunk:
+        """The one way qgf turns an observation into an executed chunk (recorder, server, plugins).
+
+        observation: {"observation.images.<cam>": uint8 HxWx3, "observation.state": (S,) robot units}.
+        generator: a CPU generator for the initial noise (CPU and GPU runs of a seed share noise);
+            None uses torch's global RNG.
+        critic / guidance: as in `predict_chunk` (best-of-N draws its N candidates here).
+        noise_scale: multiplies the initial noise (1.0: the stock sampler; > 1 widens the draws, an
+            exploration option for critic data, recorded as its own condition).
+        """
+        t0 = time.perf_counter()
+        batch = self.batch_from_observations(observation, task)
+        noise = self.make_noise(candidates_per_observation(guidance, critic is not None), generator=generator)
+        if noise_scale != 1.0:
+            noise = noise * float(noise_scale)
+        _sync(self.device)
+        t1 = time.perf_counter()
+        result = self.predict_chunk(batch, noise=noise, guidance=guidance, critic=critic)
+        _sync(self.device)
+        t2 = time.perf_counter()
+        actions = self.unnormalize_actions(result.chunk).detach().float().cpu().numpy()[0]
+        chunk = result.chunk.detach().float().cpu().numpy()[0]
+        diagnostics = result.diagnostics.chunk_record(0) if result.diagnostics is not None else None
+        t3 = time.perf_counter()
+        timing = {"preprocess_ms": 1000 * (t1 - t0), "sample_ms": 1000 * (t2 - t1), "postprocess_ms": 1000 * (t3 - t2),
+                  "total_ms": 1000 * (t3 - t0)}
+        return SampledChunk(actions=actions.astype(np.float32), chunk=chunk.astype(np.float32), diagnostics=diagnostics, timing=timing)
 
     @torch.no_grad()
     def visual_tokens(self, batch: dict) -> Tensor:

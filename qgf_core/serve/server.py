@@ -9,8 +9,8 @@ this side only:
   the cameras and state the policy needs, instead of loading whatever it names;
 - every observation is checked (cameras, image dtype and shape, state names, finite values); a bad
   one is answered with INVALID_ARGUMENT and one sentence, and the server keeps serving;
-- a chunk is `FrozenPolicy.predict_chunk` with the critic and guidance config: the visual tokens come
-  from that same forward pass (one image encoding per chunk, shared by policy and critic);
+- a chunk is `FrozenPolicy.sample_chunk` (the same call `qgf record` makes in process) with the critic
+  and guidance config: the visual tokens come from that same forward pass (one image encoding per chunk, shared by policy and critic);
 - every chunk is logged (latency split into policy and guidance time, Q before / after guidance) to
   JSONL, with a summary line every N chunks;
 - the first returned `TimedAction` also carries `qgf_chunk` (the normalized chunk, numpy (n, A)) and
@@ -129,34 +129,6 @@ class TimedCritic:
         _sync(self.device)
         self.seconds += time.perf_counter() - self._backward_t0
         return None
-
-
-def _first(x) -> float | None:
-    if x is None:
-        return None
-    value = float(x.reshape(-1)[0]) if hasattr(x, "reshape") else float(x[0])
-    return value if math.isfinite(value) else None
-
-
-def chunk_diagnostics(diagnostics) -> dict:
-    """The per-chunk figures worth logging from a GuidanceDiagnostics (batch row 0)."""
-    if diagnostics is None:
-        return {"guided": False, "q_unguided": None, "q_guided": None, "delta_q": None}
-    q_u, q_g = _first(diagnostics.q_unguided), _first(diagnostics.q_guided)
-    grad = diagnostics.grad_norm[:, 0]
-    guided = grad[~torch.isnan(grad)]
-    return {
-        "guided": bool(diagnostics.guided),
-        "beta": diagnostics.beta,
-        "q_unguided": q_u,
-        "q_guided": q_g,
-        "delta_q": (q_g - q_u) if (q_u is not None and q_g is not None) else None,
-        "q_members": diagnostics.q_members[0].tolist() if diagnostics.q_members is not None else None,
-        "grad_norm_mean": float(guided.mean()) if guided.numel() else None,
-        "clipped_steps": int(diagnostics.clipped[:, 0].sum()),
-        "correction_norm_mean": float(diagnostics.correction_norm[:, 0].mean()),
-        "best_index": int(diagnostics.best_index[0]) if diagnostics.best_index is not None else None,
-    }
 
 
 class QGFPolicyServer(PolicyServer):
@@ -315,35 +287,27 @@ class QGFPolicyServer(PolicyServer):
         task = raw.get("task") if isinstance(raw.get("task"), str) and raw.get("task").strip() else frozen.task
         if raw.get("qgf.noise_seed") is not None:  # a qgf client starting an episode: reproducible noise
             self.generator.manual_seed(int(raw["qgf.noise_seed"]))
-        batch = frozen.batch_from_observations(self._policy_observation(raw), task)
-        guided = self.critic is not None and self.guidance is not None
-        n_cand = self.guidance.best_of_n if guided and self.guidance.selects else 1
-        noise = frozen.make_noise(n_cand, self.generator)
-        _sync(frozen.device)
-        t1 = time.perf_counter()
+        observation = self._policy_observation(raw)
         if self.critic is not None:
             self.critic.seconds = 0.0
-        result = frozen.predict_chunk(batch, noise=noise, guidance=self.guidance, critic=self.critic)
-        _sync(frozen.device)
-        t2 = time.perf_counter()
+        # The same call `qgf record` makes in process: a served and a local episode are the same code.
+        out = frozen.sample_chunk(observation, self.generator, critic=self.critic, guidance=self.guidance, task=task)
         n = self.actions_per_chunk
-        actions = frozen.unnormalize_actions(result.chunk).detach().cpu()[0, :n]
-        chunk = result.chunk.detach().cpu()[0, :n]
         self.last_processed_obs = observation_t
-        timed = self._time_action_chunk(observation_t.get_timestamp(), list(actions), observation_t.get_timestep())
-        diagnostics = chunk_diagnostics(result.diagnostics)
+        timed = self._time_action_chunk(observation_t.get_timestamp(), list(torch.from_numpy(out.actions[:n])), observation_t.get_timestep())
+        diagnostics = out.diagnostics or {"guided": False, "q_unguided": None, "q_guided": None, "delta_q": None}
         # Extra attribute, ignored by lerobot's client, recorded by ours: the whole normalized chunk as one
         # numpy array on the first action (50 more pickled tensors would double the payload's cost).
-        timed[0].qgf_chunk = chunk.numpy()
-        t3 = time.perf_counter()
+        timed[0].qgf_chunk = out.chunk[:n]
         guidance_s = self.critic.seconds if self.critic is not None else 0.0
+        sample_ms = out.timing["sample_ms"]
         timing = {
-            "total_ms": 1000 * (t3 - t0),
-            "preprocess_ms": 1000 * (t1 - t0),
-            "sample_ms": 1000 * (t2 - t1),
-            "policy_ms": 1000 * (t2 - t1 - guidance_s),
+            "total_ms": 1000 * (time.perf_counter() - t0),
+            "preprocess_ms": out.timing["preprocess_ms"],
+            "sample_ms": sample_ms,
+            "policy_ms": sample_ms - 1000 * guidance_s,
             "guidance_ms": 1000 * guidance_s,
-            "postprocess_ms": 1000 * (t3 - t2),
+            "postprocess_ms": out.timing["postprocess_ms"],
         }
         timed[0].qgf_diagnostics = {**diagnostics, **timing}
         self.chunk_log.chunk({"time": time.time(), "timestep": observation_t.get_timestep(), "actions": n, **timing, **diagnostics})
