@@ -1,14 +1,38 @@
-"""Atomic writes used by every step (sessions, labels, critics, plots): write to a temp file in the same folder, then rename."""
+"""Files every step writes and reads: atomic publishing and versioned JSON.
+
+Writes (sessions, labels, critics, plots, the chunk store): to a temp file `.<name>.<random>.tmp` beside
+the target, then `publish` (ordinary permissions under the umask, `os.replace`). Leftover temp files
+of a killed run are removed by the next write of the same target (`remove_stale_temps`).
+
+Reads of qgf's own JSON files: `read_versioned_json` checks `format` and `version` and turns a
+missing, corrupt, foreign or newer file into one sentence that names it.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from qgf_core.errors import QGFError, SchemaMismatch
 
-def publish(tmp: str | Path, path: Path) -> None:
+STALE_AFTER_S = 60.0  # a temp file older than this, and not in use, is a killed run's leftover
+
+
+def temp_beside(path: str | os.PathLike) -> Path:
+    """A new empty temp file in `path`'s folder (created if needed), named `.<name>.<random>.tmp`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
     """Rename a finished temp file into place with ordinary permissions (mkstemp makes it 0600)."""
     umask = os.umask(0)
     os.umask(umask)
@@ -16,18 +40,70 @@ def publish(tmp: str | Path, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def write_json_atomic(path: Path, payload: dict) -> None:
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
+    """`with atomic_write(p) as tmp:` write `tmp`; on success it replaces `p`, on any error it is removed."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temp_beside(path)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, sort_keys=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
         publish(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
         raise
+    remove_stale_temps(path)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
+    write_bytes_atomic(path, (json.dumps(payload, indent=2, sort_keys=False) + "\n").encode())
+
+
+def remove_stale_temps(path: str | os.PathLike, in_use: Callable[[Path], bool] | None = None,
+                       older_than_s: float = STALE_AFTER_S) -> list[Path]:
+    """Delete leftover `.<name>.*.tmp` files of `path` older than `older_than_s` (and not `in_use`); returns them."""
+    path = Path(path)
+    removed = []
+    now = time.time()
+    for tmp in path.parent.glob(f".{path.name}.*.tmp") if path.parent.is_dir() else []:
+        with contextlib.suppress(FileNotFoundError):
+            if now - tmp.stat().st_mtime < older_than_s or (in_use is not None and in_use(tmp)):
+                continue
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
+def read_versioned_json(path: str | os.PathLike, format: str, version: int, *, fix: str, missing: str | None = None) -> dict:
+    """A qgf JSON file as a dict, after checking its `format` and `version` fields.
+
+    Each failure is one sentence naming the file: missing (`missing`, else "... does not exist; <fix>."),
+    unreadable or corrupt, not a JSON object, another format, a newer version ("upgrade qgf"), an older one.
+    `fix` says what to do, e.g. "re-run `qgf train` to write it again".
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise QGFError(missing or f"{path} does not exist; {fix}.")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise QGFError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}); {fix}.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise QGFError(f"{path} could not be read ({exc.__class__.__name__}: {exc}); {fix}.") from None
+    if not isinstance(data, dict):
+        raise SchemaMismatch(f"{path} does not hold a JSON object; {fix}.")
+    if data.get("format") != format:
+        raise SchemaMismatch(f"{path} is not a {format} file (its format is {data.get('format')!r}); {fix}.")
+    found = data.get("version")
+    if isinstance(found, int) and found > version:
+        raise SchemaMismatch(f"{path} is {format} version {found}, newer than the version {version} this qgf reads; upgrade qgf.")
+    if found != version:
+        raise SchemaMismatch(f"{path} is {format} version {found!r} but this qgf reads version {version}; {fix}.")
+    return data

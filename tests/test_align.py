@@ -242,15 +242,17 @@ def test_cli_error_is_one_red_line(tmp_path):
     assert "Traceback" not in result.stderr and lines[0].startswith("Error:") and "bad.h5" in result.stderr
 
 
-def test_store_reader_train_arrays(store):
+def test_store_reader_transitions(store):
     from qgf_core.chunks.store import open_store
 
     with open_store(store.out) as s:
-        train, val = s.train_arrays(TRAIN), s.train_arrays(VAL)
+        train, val = s.transitions(TRAIN), s.transitions(VAL)
         assert train["actions"].shape[1:] == (50, 8) and len(train["reward"]) + len(val["reward"]) == s.num_chunks
+        assert sorted(np.concatenate([train["chunk"], val["chunk"]]).tolist()) == list(range(s.num_chunks))
+        np.testing.assert_array_equal(train["actions"], s.f["chunks/actions"][:][train["chunk"]])
         live = train["next_frame"] >= 0
-        np.testing.assert_array_equal(train["next_state"][live], s.f["frames/state"][:][train["next_frame"][live]])
-        assert (train["next_state"][~live] == 0).all()
+        assert (train["terminal"][~live] == 1).all() and (train["terminal"][live] == 0).all()
+        assert s.states().shape == (s.num_frames, 8) and s.states().dtype == np.float32
 
 
 def test_last_chunk_is_terminal_even_when_its_window_ends_early():
@@ -290,3 +292,26 @@ def test_recorded_policy_missing_on_this_machine_names_it(tmp_path, policy):
     with pytest.raises(QGFError, match=r"gone/smolvla does not exist.*recorded with policy 'tiny_stats_smolvla'; pass --policy"):
         align([raw], tmp_path / "c.h5")
     assert align([raw], tmp_path / "c.h5", policy=policy).table.episodes == 2  # same fingerprint: accepted
+
+
+def test_store_has_ordinary_permissions_and_old_temp_files_are_cleaned(raw, tmp_path):
+    import os
+    import time
+
+    from qgf_core.chunks.align import align
+
+    out = tmp_path / "chunks.h5"
+    killed = tmp_path / ".chunks.h5.k1ll3d.tmp"  # what a killed align leaves behind
+    killed.write_bytes(b"half a store")
+    os.utime(killed, (time.time() - 3600, time.time() - 3600))
+    fresh = tmp_path / ".chunks.h5.running.tmp"  # seconds old: may be another align's file in progress
+    fresh.write_bytes(b"")
+    other = tmp_path / ".other.h5.k1ll3d.tmp"
+    other.write_bytes(b"")
+    os.utime(other, (time.time() - 3600, time.time() - 3600))
+    summary = align([raw], out, val_episodes=1)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(out).st_mode & 0o777 == 0o666 & ~umask  # like any file this process creates, not mkstemp's 0600
+    assert summary.removed_temps == [killed] and not killed.exists()
+    assert fresh.exists() and other.exists()  # too young to be a leftover; another target's file

@@ -133,3 +133,47 @@ def test_foreign_file_is_refused(tmp_path, policy):
         f["x"] = np.zeros(2)
     with pytest.raises(SchemaMismatch, match="not a qgf chunk store"):
         extract(foreign, policy)
+
+
+def test_realign_keeps_the_tokens_of_unchanged_frames(raw, policy, tmp_path):
+    from typer.testing import CliRunner
+
+    from qgf_cli.main import app
+    from qgf_core.chunks.align import align
+    from qgf_core.chunks.extract import extract
+
+    out = tmp_path / "chunks.h5"
+    align([raw], out, val_episodes=1)
+    extract(out, policy, batch_size=8, max_frames=10)  # 10 of the 15 frames
+    with h5py.File(out) as f:
+        before = {(int(e), int(i)): f["tokens"][r] for r, (e, i, d) in
+                  enumerate(zip(f["frames/episode"][:], f["frames/frame_index"][:], f["tokens_done"][:])) if d}
+    # A second dataset joins: the first one's frames are unchanged, the new ones have no tokens yet.
+    make_recording(tmp_path / "more" / "session_y", [(30, "success")], policy=policy.identity, replan_every=10, hw=(64, 64))
+    result = CliRunner().invoke(app, ["align", str(raw), str(tmp_path / "more"), "--out", str(out), "--val-episodes", "1"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    said = " ".join(result.output.split())  # rich wraps long lines
+    assert "Kept the visual tokens of 10 unchanged frames" in said and "(8 frames still need tokens)" in said, said
+    with h5py.File(out) as f:
+        names = [n.decode() for n in f["episodes/dataset"][:]]
+        done = f["tokens_done"][:]
+        assert int(done.sum()) == 10 and f["tokens"].attrs["token_form"] == "connector-unscaled"
+        for r in np.flatnonzero(done):
+            episode = int(f["frames/episode"][r])
+            assert names[episode] == "session_x"
+            np.testing.assert_array_equal(f["tokens"][r], before[(episode, int(f["frames/frame_index"][r]))])
+    rest = extract(out, policy, batch_size=8)
+    assert (rest.already_done, rest.computed) == (10, 8) and rest.complete
+
+
+def test_realign_with_another_policy_says_the_tokens_are_dropped(raw, store_path, policy):
+    from qgf_core.chunks.align import align
+    from qgf_core.chunks.extract import extract
+
+    extract(store_path, policy, batch_size=8, max_frames=4)
+    with h5py.File(store_path, "r+") as f:  # as if another policy had made them
+        f["tokens"].attrs["policy"] = '{"name": "other-smolvla", "fingerprint": "fedcba9876543210"}'
+    summary = align([raw], store_path, val_episodes=1)
+    assert summary.tokens_kept == 0 and "other-smolvla" in summary.tokens_note
+    with h5py.File(store_path) as f:
+        assert "tokens" not in f

@@ -31,7 +31,7 @@ def command(
 ) -> None:
     """Align every labelled episode into one chunk store: frames once, normalized 50-step chunks, reward and terminal flag, next observation, episode-level split.
 
-    States and chunks are normalized with the statistics of the policy that recorded the data (named in qgf_session.json, or --policy), never with the rollouts' own. An existing store is replaced only once the new one is complete.
+    States and chunks are normalized with the statistics of the policy that recorded the data (named in qgf_session.json, or --policy), never with the rollouts' own. An existing store is replaced only once the new one is complete; the visual tokens `qgf extract` added to it are kept for every frame that is unchanged (same dataset, episode, frame, policy and state).
 
     Example: [bold]qgf align data/raw --out data/chunks.h5 --val-episodes 10 --seed 0[/bold]
     Example: [bold]qgf align data/raw/lerobot_run --policy path/to/smolvla --replan-every 25[/bold]
@@ -56,8 +56,22 @@ def command(
         console.print(f"[yellow]Skipped {len(summary.skipped_unlabelled)} unlabelled episode(s):[/yellow] {', '.join(summary.skipped_unlabelled)}")
     if summary.forced_terminal:
         console.print(f"{summary.forced_terminal} chunk(s) are terminal because their episode produced no later chunk.")
+    if summary.removed_temps:
+        console.print(f"Removed {len(summary.removed_temps)} temporary file(s) left by an interrupted align: {', '.join(p.name for p in summary.removed_temps)}")
     verb = "Replaced" if replaced else "Wrote"
-    console.print(f"{verb} {out}: {summary.frames:,} frames, {summary.frames_per_s:,.0f} frames/s ({summary.seconds:.1f} s with loading). Next: qgf extract {out}")
+    console.print(f"{verb} {out}: {summary.frames:,} frames, {summary.frames_per_s:,.0f} frames/s ({summary.seconds:.1f} s with loading).")
+    if summary.tokens_note:
+        console.print(f"[yellow]The replaced store's visual tokens were dropped:[/yellow] {summary.tokens_note}.")
+    elif summary.tokens_before:
+        console.print(
+            f"Kept the visual tokens of {summary.tokens_kept:,} unchanged frames (same dataset, episode, frame, policy and state) "
+            f"of the {summary.tokens_before:,} the replaced store had."
+        )
+    todo = summary.frames - summary.tokens_kept
+    if todo == 0:
+        console.print("Every frame has its visual tokens; next: qgf train.")
+    else:
+        console.print(f"Next: qgf extract {out}" + (f" ({todo:,} frames still need tokens)" if summary.tokens_kept else ""))
 
 
 def print_table(table, title: str) -> None:

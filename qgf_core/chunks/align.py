@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from qgf_core.chunks.schema import TRAIN, VAL
-from qgf_core.errors import QGFError
+from qgf_core.errors import QGFError, SchemaMismatch
 
 CHUNK_SIZE = 50  # SmolVLA's chunk length; also the horizon of the reward rule
 IMAGE_PREFIX = "observation.images."
@@ -56,6 +56,10 @@ class AlignSummary:
     seconds: float = 0.0  # wall time of the whole call (imports and policy loading included)
     write_seconds: float = 0.0  # wall time reading episodes and writing the store (progress bar teardown excluded)
     frames_per_s: float = 0.0  # stored frames per second of write_seconds
+    tokens_kept: int = 0  # frames whose visual tokens were carried over from the store replaced (unchanged frames)
+    tokens_before: int = 0  # frames that had tokens in the store replaced
+    tokens_note: str | None = None  # why the replaced store's tokens were not kept at all, if so
+    removed_temps: list[Path] = field(default_factory=list)  # leftover temp files of killed runs, deleted
 
 
 # --- 1. datasets and plans ----------------------------------------------------------------------
@@ -256,44 +260,31 @@ def _decode_video(ds, episode_index: int, key: str, timestamps: np.ndarray) -> n
 
 
 # --- 3. the whole alignment -------------------------------------------------------------------
-def resolve_policy(policy, sessions: dict[Path, Any], datasets: list[Path]):
-    """The FrozenPolicy whose statistics normalize the data: `policy` if given, else the sessions' one.
+def _previous_store(out: Path, policy):
+    """The store about to be replaced, open for reading, when it holds tokens of this policy; else (None, why not).
 
-    Every dataset recorded by `qgf record` names its policy; all must match the one used here,
-    because the sampler's stored chunks are already normalized with that policy's statistics.
+    A file that is not a readable store is simply replaced; one that another process has open for
+    writing (a running `qgf extract`) is refused, so its tokens are never lost mid-run.
     """
-    if policy is None:
-        recorded = {p: s.policy for p, s in sessions.items() if s is not None and s.policy}
-        missing = [p for p in datasets if p not in recorded]
-        if missing:
-            raise QGFError(f"{missing[0]} has no qgf_session.json naming the policy that recorded it; pass --policy.")
-        prints = {r.get("fingerprint") for r in recorded.values()}
-        if len(prints) > 1:
-            raise QGFError("The datasets were recorded with different policies; align each policy's datasets into its own file.")
-        first = next(iter(recorded.values()))
-        spec = first.get("path") or first.get("name")
-        try:
-            policy = _load_policy(spec, hint="pass --policy with its checkpoint directory")
-        except QGFError as exc:  # e.g. recorded on another machine: say which policy is needed
-            raise QGFError(f"{exc} (The datasets were recorded with policy {first.get('name')!r}; pass --policy with its checkpoint.)") from None
-    elif isinstance(policy, (str, Path)):
-        policy = _load_policy(str(policy), hint="pass a SmolVLA checkpoint directory")
-    fingerprint = policy.identity.get("fingerprint")
-    for path, session in sessions.items():
-        if session is not None and session.policy and session.policy.get("fingerprint") != fingerprint:
-            raise QGFError(
-                f"{path} was recorded with policy {session.policy.get('name')!r} (fingerprint {session.policy.get('fingerprint')}) "
-                f"but the policy given is {policy.identity.get('name')!r} ({fingerprint}); pass the recording policy or align it separately."
-            )
-    return policy
+    from qgf_core.chunks.schema import TOKEN_FORM
+    from qgf_core.chunks.store import open_store
 
-
-def _load_policy(spec: str, *, hint: str):
-    from qgf_core.policy import load_policy
-
-    if spec is None:
-        raise QGFError(f"No policy is recorded for these datasets; {hint}.")
-    return load_policy(spec)
+    if not Path(out).exists():
+        return None, None
+    try:
+        old = open_store(out)
+    except SchemaMismatch:
+        return None, None
+    if not old.has_tokens or not old.tokens_done().any():
+        old.close()
+        return None, None
+    made_by = old.tokens_policy or {}
+    if made_by.get("fingerprint") != policy.identity.get("fingerprint") or old.token_form != TOKEN_FORM:
+        why = (f"its visual tokens came from policy {made_by.get('name')!r} (form {old.token_form!r}), not the aligning policy "
+               f"{policy.identity.get('name')!r}, so none were kept")
+        old.close()
+        return None, why
+    return old, None
 
 
 def align(
@@ -313,6 +304,7 @@ def align(
     `replan_every`: chunk spacing for datasets without stored chunks (default: the session's, else 50).
     """
     from qgf_core.chunks.store import StoreWriter, open_store
+    from qgf_core.policy.loading import resolve_policy
     from qgf_core.progress import progress
     from qgf_core.rollouts.labels import read_labels
     from qgf_core.rollouts.session import read_session, session_path
@@ -324,7 +316,10 @@ def align(
     if replan_every is not None and replan_every < 1:
         raise QGFError(f"--replan-every must be at least 1, got {replan_every}.")
     sessions = {p: read_session(p) if session_path(p).exists() else None for p in datasets}
-    policy = resolve_policy(policy, sessions, datasets)
+    policy = resolve_policy(
+        policy, {p: s.policy if s is not None else None for p, s in sessions.items()}, made="recorded",
+        remedy="pass the recording policy or align its datasets separately",
+    )
 
     # 1. plans from metadata only
     opened, recordings, plans, skipped = {}, {}, [], []
@@ -340,7 +335,11 @@ def align(
     sources = {p.chunk_source for p in plans}
     chunk_source = sources.pop() if len(sources) == 1 else "mixed"
 
-    # 2. episodes -> store
+    # 2. episodes -> store; the visual tokens of unchanged frames come along from the store replaced
+    previous, tokens_note = _previous_store(out, policy)
+    old_rows = previous.token_rows() if previous is not None else {}
+    old_state = previous.states() if previous is not None else None
+    carry_new, carry_old = [], []
     writer = StoreWriter(out, cameras={c: image_hw[c] for c in cameras}, state_dim=state_dim, action_dim=action_dim, chunk_size=CHUNK_SIZE)
     forced = 0
     t_write = time.perf_counter()  # throughput excludes imports and policy loading
@@ -358,6 +357,11 @@ def align(
                     actions = _numpy(policy.normalize_actions(raw.reshape(-1, action_dim))).reshape(raw.shape)
                 reward, terminal, next_local, n_forced = chunk_transitions(plan.chunk_frames, plan.length, plan.outcome == "success")
                 forced += n_forced
+                for i, frame in enumerate(plan.chunk_frames):  # unchanged: same dataset, episode, frame, policy and state
+                    row = old_rows.get((plan.dataset.name, plan.episode_index, int(frame)))
+                    if row is not None and np.allclose(state[i], old_state[row], rtol=1e-6, atol=1e-6):
+                        carry_new.append(writer.num_frames + i)
+                        carry_old.append(row)
                 writer.add_episode(
                     dataset=plan.dataset.name, episode_index=plan.episode_index, outcome=plan.outcome, split=plan.split,
                     chunk_source=plan.chunk_source, images=ep["images"], state=state, frame_index=plan.chunk_frames,
@@ -371,10 +375,15 @@ def align(
         rebuilt = sorted({p.dataset for p in plans if p.chunk_source == SOURCE_REBUILT})
         extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt}}
         t_commit = time.perf_counter()
+        if previous is not None:
+            writer.carry_tokens(previous, np.array(carry_new, np.int64), np.array(carry_old, np.int64))
+            previous.close()
         writer.commit(policy=policy.identity, chunk_source=chunk_source, fps=fps, split_seed=seed, extra=extra)
         write_seconds = loop_seconds + time.perf_counter() - t_commit
     except BaseException:
         writer.abort()
+        if previous is not None:
+            previous.close()
         raise
 
     # 3. Table I of the finished file
@@ -382,7 +391,8 @@ def align(
         table = store.summary()
     return AlignSummary(out=Path(out), table=table, skipped_unlabelled=skipped, forced_terminal=forced,
                         frames=table.frames, seconds=time.perf_counter() - t0, write_seconds=write_seconds,
-                        frames_per_s=table.frames / max(write_seconds, 1e-9))
+                        frames_per_s=table.frames / max(write_seconds, 1e-9), tokens_kept=len(carry_new),
+                        tokens_before=len(old_rows), tokens_note=tokens_note, removed_temps=writer.removed_temps)
 
 
 def _replan_every(given: int | None, session) -> int:

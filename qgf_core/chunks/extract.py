@@ -44,25 +44,12 @@ class ExtractSummary:
 
 def _resolve_policy(policy, store, device: str):
     """The policy that normalized the store, unless another is given (then it must be the same one)."""
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import resolve_policy
 
-    recorded = store.policy
-    if policy is None:
-        spec = recorded.get("path") or recorded.get("name")
-        if not spec:
-            raise QGFError(f"{store.path} does not record which policy normalized it; pass --policy.")
-        try:
-            policy = load_policy(spec, device=device)
-        except QGFError as exc:
-            raise QGFError(f"{exc} (The store was aligned with policy {recorded.get('name')!r}; pass --policy with its checkpoint.)") from None
-    elif isinstance(policy, (str, Path)):
-        policy = load_policy(str(policy), device=device)
-    if policy.identity.get("fingerprint") != recorded.get("fingerprint"):
-        raise QGFError(
-            f"{store.path} was aligned with policy {recorded.get('name')!r} (fingerprint {recorded.get('fingerprint')}) but "
-            f"--policy is {policy.identity.get('name')!r} ({policy.identity.get('fingerprint')}); tokens must come from the "
-            "same policy, so pass that one or re-run `qgf align --policy` with this one."
-        )
+    policy = resolve_policy(
+        policy, {store.path: store.policy}, made="aligned", device=device,
+        remedy="tokens must come from the same policy, so pass that one or re-run `qgf align --policy` with this one",
+    )
     if policy.token_form != TOKEN_FORM:
         raise QGFError(f"The policy gives tokens of form {policy.token_form!r} but chunk stores hold {TOKEN_FORM!r}; update qgf.")
     return policy
@@ -70,9 +57,7 @@ def _resolve_policy(policy, store, device: str):
 
 def _ensure_tokens(store, policy) -> None:
     """Create /tokens (allocated in full) and /tokens_done on first use; else check they match `policy`."""
-    import json
-
-    import h5py
+    from qgf_core.chunks.store import create_tokens
 
     f = store.f
     shape = (store.num_frames, *policy.token_shape)
@@ -87,14 +72,7 @@ def _ensure_tokens(store, policy) -> None:
         if tuple(f["tokens"].shape) != shape or "tokens_done" not in f:
             raise QGFError(f"{store.path}: /tokens has shape {tuple(f['tokens'].shape)}, expected {shape}; re-run `qgf align` to rebuild the store.")
         return
-    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
-    dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)  # all space now: later batch writes change no metadata
-    space = h5py.h5s.create_simple(shape)
-    h5py.h5d.create(f.id, b"tokens", h5py.h5t.IEEE_F16LE, space, dcpl=dcpl)
-    f.create_dataset("tokens_done", data=np.zeros(store.num_frames, dtype=np.uint8))
-    f["tokens"].attrs["policy"] = json.dumps(policy.identity)
-    f["tokens"].attrs["token_form"] = policy.token_form
-    f.flush()
+    create_tokens(f, store.num_frames, policy.token_shape, policy.identity, policy.token_form)
 
 
 def frame_observations(store, rows: np.ndarray, camera_keys: list[str]) -> list[dict]:

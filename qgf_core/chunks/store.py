@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 from qgf_core.chunks.schema import SCHEMA_NAME, SCHEMA_VERSION, TRAIN, VAL, check_schema, read_json_attr
 from qgf_core.errors import QGFError, SchemaMismatch
+from qgf_core.files import publish, remove_stale_temps, temp_beside
 
 IMAGE_GZIP_LEVEL = 4  # h5py's default level; per-frame chunks keep random access to one frame cheap
 SPLIT_NAMES = {TRAIN: "train", VAL: "validation"}
@@ -153,17 +153,9 @@ class ChunkStore:
 
     def tokens_done(self) -> np.ndarray:
         """(F,) bool: frames whose visual tokens are stored."""
-        if not self.has_tokens:
+        if not self.has_tokens or "tokens_done" not in self.f:
             return np.zeros(self.num_frames, dtype=bool)
         return self.f["tokens_done"][:].astype(bool)
-
-    def require_tokens(self) -> None:
-        """Raise unless every frame has its visual tokens (what training needs)."""
-        done = self.tokens_done()
-        if not done.all():
-            raise QGFError(
-                f"{self.path} has visual tokens for {int(done.sum()):,} of {done.size:,} frames; run `qgf extract {self.path}` first."
-            )
 
     def tokens(self, frames: np.ndarray) -> np.ndarray:
         """(len(frames), N, D) float16 tokens of these /frames rows (any order, repeats allowed)."""
@@ -173,37 +165,38 @@ class ChunkStore:
         """(len(frames), H, W, 3) uint8 images of one camera for these /frames rows."""
         return _take_rows(self.f[f"frames/images/{camera}"], frames)
 
-    # --- arrays for training --------------------------------------------------------------
-    def split_of_episodes(self) -> np.ndarray:
-        return self.f["episodes/split"][:]
+    # --- arrays for training (qgf_core.chunks.dataset) -------------------------------------
+    def states(self) -> np.ndarray:
+        """(F, state_dim) float32 normalized state of every stored frame."""
+        return np.asarray(self.f["frames/state"][:], dtype=np.float32)
 
-    def train_arrays(self, split: int) -> dict[str, np.ndarray]:
-        """Per-chunk arrays of one split (TRAIN or VAL), tokens excluded (read them with `tokens`).
+    def transitions(self, split: int) -> dict[str, np.ndarray]:
+        """Per-chunk arrays of one split (TRAIN or VAL); states and tokens are per frame (`states`, `tokens`).
 
-        Keys: chunk (row in /chunks), frame, next_frame (-1 when terminal), state, next_state (zeros
-        when terminal), actions, reward, terminal, episode.
+        Keys: chunk (row in /chunks), frame, next_frame (-1 when terminal), actions, reward, terminal, episode.
         """
         if split not in (TRAIN, VAL):
             raise ValueError(f"split must be TRAIN ({TRAIN}) or VAL ({VAL}), got {split!r}")
         c = self.f["chunks"]
         rows = np.flatnonzero(c["split"][:] == split)
-        frame = c["frame"][:][rows]
-        next_frame = c["next_frame"][:][rows]
-        state_all = self.f["frames/state"][:]
-        next_state = np.zeros((rows.size, state_all.shape[1]), dtype=np.float32)
-        has_next = next_frame >= 0
-        next_state[has_next] = state_all[next_frame[has_next]]
         return {
             "chunk": rows,
-            "frame": frame,
-            "next_frame": next_frame,
-            "state": state_all[frame],
-            "next_state": next_state,
-            "actions": _take_rows(c["actions"], rows),
-            "reward": c["reward"][:][rows],
-            "terminal": c["terminal"][:][rows],
-            "episode": c["episode"][:][rows],
+            "frame": c["frame"][:][rows].astype(np.int64),
+            "next_frame": c["next_frame"][:][rows].astype(np.int64),
+            "actions": np.ascontiguousarray(_take_rows(c["actions"], rows), dtype=np.float32),
+            "reward": c["reward"][:][rows].astype(np.float32),
+            "terminal": c["terminal"][:][rows].astype(np.float32),
+            "episode": c["episode"][:][rows].astype(np.int64),
         }
+
+    def token_rows(self) -> dict[tuple[str, int, int], int]:
+        """(dataset name, episode index, frame index) -> /frames row, for the frames that have visual tokens."""
+        e = self.f["episodes"]
+        names = [_str(n) for n in e["dataset"][:]]
+        episode_index = e["episode_index"][:]
+        episode, frame_index = self.f["frames/episode"][:], self.f["frames/frame_index"][:]
+        return {(names[episode[r]], int(episode_index[episode[r]]), int(frame_index[r])): int(r)
+                for r in np.flatnonzero(self.tokens_done())}
 
     def summary(self) -> StoreSummary:
         e = self.f["episodes"]
@@ -259,10 +252,8 @@ class StoreWriter:
     def __init__(self, out: Path, *, cameras: dict[str, tuple[int, int]], state_dim: int, action_dim: int, chunk_size: int):
         h5py = _import_h5py()
         self.out = Path(out)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent)
-        os.close(fd)
-        self.tmp = Path(tmp)
+        self.removed_temps = remove_stale_temps(self.out, in_use=_open_elsewhere)  # a killed run's leftovers
+        self.tmp = temp_beside(self.out)
         self.f = h5py.File(self.tmp, "w")
         self.cameras = list(cameras)
         self.chunk_size = chunk_size
@@ -323,6 +314,19 @@ class StoreWriter:
         self.episodes.append({"dataset": dataset, "episode_index": episode_index, "outcome": outcome,
                               "split": split, "chunk_source": chunk_source})
 
+    def carry_tokens(self, old: ChunkStore, new_rows: np.ndarray, old_rows: np.ndarray, block: int = 256) -> int:
+        """Copy the visual tokens of `old_rows` of a previous store into `new_rows` (increasing) of this one."""
+        new_rows, old_rows = np.asarray(new_rows, np.int64), np.asarray(old_rows, np.int64)
+        if new_rows.size == 0:
+            return 0
+        create_tokens(self.f, self.num_frames, old.token_shape, old.tokens_policy, old.token_form)
+        tokens, done = self.f["tokens"], self.f["tokens_done"]
+        for i in range(0, new_rows.size, block):
+            dst, src = new_rows[i : i + block], old_rows[i : i + block]
+            tokens[dst] = old.tokens(src)
+            done[dst] = 1
+        return int(new_rows.size)
+
     def commit(self, *, policy: dict, chunk_source: str, fps: int, split_seed: int, extra: dict | None = None) -> Path:
         """Write /episodes and the root attributes last, then rename the file into place."""
         from qgf_core import __version__
@@ -350,7 +354,7 @@ class StoreWriter:
         a["schema"] = SCHEMA_NAME
         a["schema_version"] = SCHEMA_VERSION
         self.f.close()
-        os.replace(self.tmp, self.out)
+        publish(self.tmp, self.out)
         return self.out
 
     def abort(self) -> None:
@@ -358,6 +362,28 @@ class StoreWriter:
             self.f.close()
         with contextlib.suppress(FileNotFoundError):
             self.tmp.unlink()
+
+
+def create_tokens(f, num_frames: int, token_shape: tuple[int, int], policy: dict, token_form: str) -> None:
+    """/tokens (F, N, D) float16, allocated in full now (later batch writes change no HDF5 metadata), and /tokens_done."""
+    h5py = _import_h5py()
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+    space = h5py.h5s.create_simple((num_frames, *token_shape))
+    h5py.h5d.create(f.id, b"tokens", h5py.h5t.IEEE_F16LE, space, dcpl=dcpl)
+    f.create_dataset("tokens_done", data=np.zeros(num_frames, dtype=np.uint8))
+    f["tokens"].attrs["policy"] = json.dumps(policy)
+    f["tokens"].attrs["token_form"] = token_form
+    f.flush()
+
+
+def _open_elsewhere(path: Path) -> bool:
+    """True when another process holds this HDF5 file open for writing (HDF5's file lock refuses us)."""
+    try:
+        _import_h5py().File(path, "r").close()
+    except OSError as exc:
+        return "lock" in str(exc).lower()
+    return False
 
 
 def _append(ds, values: np.ndarray) -> None:

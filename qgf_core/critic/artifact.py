@@ -19,7 +19,8 @@ from pathlib import Path
 
 from qgf_core import __version__
 from qgf_core.critic.configuration_critic import CriticConfig
-from qgf_core.errors import IncompatibleCritic, QGFError, SchemaMismatch
+from qgf_core.errors import IncompatibleCritic, QGFError
+from qgf_core.files import read_versioned_json
 
 FORMAT, VERSION = "qgf-critic", 1
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
@@ -105,19 +106,9 @@ def save_critic(
 
 def read_critic_config(directory: str | os.PathLike) -> dict:
     directory = Path(directory)
-    config_path = directory / CONFIG
-    if not config_path.exists() or not (directory / WEIGHTS).exists():
+    if not (directory / CONFIG).exists() or not (directory / WEIGHTS).exists():
         raise QGFError(f"{directory} is not a critic directory (needs {CONFIG} and {WEIGHTS}); pass a directory written by `qgf train`.")
-    try:
-        config = json.loads(config_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise QGFError(f"{config_path} is not valid JSON ({exc.msg}); re-run `qgf train` to rewrite it.") from None
-    if config.get("format") != FORMAT or config.get("version") != VERSION:
-        raise SchemaMismatch(
-            f"{config_path} is not a {FORMAT} version {VERSION} config (format={config.get('format')!r}, "
-            f"version={config.get('version')!r}); re-train it with this qgf's `qgf train`."
-        )
-    return config
+    return read_versioned_json(directory / CONFIG, FORMAT, VERSION, fix="re-train the critic with this qgf's `qgf train`")
 
 
 def _fingerprint(policy) -> str | None:

@@ -152,3 +152,38 @@ def _load_dir(checkpoint: Path, device: str, *, name: str | None, path_as_given:
     identity = policy_identity(checkpoint, name=name)
     identity["path"] = path_as_given
     return FrozenPolicy(policy, pre, post, identity=identity, device=device)
+
+
+def resolve_policy(given, named: dict, *, made: str, remedy: str, device: str = "auto"):
+    """The policy that made some data, checked by fingerprint: what `qgf align` and `qgf extract` both need.
+
+    `given`: a FrozenPolicy, a checkpoint spec, or None for the one policy the sources name.
+    `named`: each source (a dataset directory, a chunk store) -> the policy identity it records, or
+    None when it records none. `made` is the verb for messages ("recorded", "aligned"); `remedy` ends
+    the sentence refusing a mismatch. Every failure is one QGFError sentence naming the source.
+    """
+    recorded = {source: ident for source, ident in named.items() if ident}
+    if given is None:
+        unnamed = [source for source, ident in named.items() if not ident]
+        if unnamed or not recorded:
+            raise QGFError(f"{unnamed[0] if unnamed else 'The data'} does not record which policy {made} it; pass --policy.")
+        if len({ident.get("fingerprint") for ident in recorded.values()}) > 1:
+            raise QGFError(f"The sources were {made} with different policies; align each policy's datasets into its own file.")
+        first = next(iter(recorded.values()))
+        spec = first.get("path") or first.get("name")
+        try:
+            policy = load_policy(spec, device=device)
+        except QGFError as exc:  # e.g. made on another machine: say which policy is needed
+            raise QGFError(f"{exc} (The data was {made} with policy {first.get('name')!r}; pass --policy with its checkpoint.)") from None
+        label = f"the policy loaded from {spec}"
+    else:
+        policy = load_policy(str(given), device=device) if isinstance(given, (str, Path)) else given
+        label = "--policy"
+    mine = policy.identity
+    for source, ident in recorded.items():
+        if ident.get("fingerprint") != mine.get("fingerprint"):
+            raise QGFError(
+                f"{source} was {made} with policy {ident.get('name')!r} (fingerprint {ident.get('fingerprint')}) but {label} "
+                f"is {mine.get('name')!r} ({mine.get('fingerprint')}); {remedy}."
+            )
+    return policy

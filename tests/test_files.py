@@ -1,0 +1,71 @@
+"""qgf_core.files: atomic publishing with ordinary permissions, leftover temp files, the versioned-JSON reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import pytest
+
+from qgf_core.errors import QGFError, SchemaMismatch
+from qgf_core.files import atomic_write, read_versioned_json, remove_stale_temps, write_json_atomic
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def test_atomic_write_publishes_with_ordinary_permissions_or_leaves_the_target_alone(tmp_path):
+    target = tmp_path / "sub" / "x.json"
+    write_json_atomic(target, {"a": 1})
+    assert json.loads(target.read_text()) == {"a": 1}
+    assert os.stat(target).st_mode & 0o777 == 0o666 & ~_umask()
+    with pytest.raises(RuntimeError), atomic_write(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert json.loads(target.read_text()) == {"a": 1}
+    assert sorted(p.name for p in target.parent.iterdir()) == ["x.json"]
+
+
+def test_leftover_temps_are_removed_only_when_old_and_unused(tmp_path):
+    target = tmp_path / "labels.json"
+    old, young, busy = (tmp_path / f".labels.json.{tag}.tmp" for tag in ("old", "young", "busy"))
+    for p in (old, young, busy):
+        p.write_text("")
+    for p in (old, busy):
+        os.utime(p, (time.time() - 600, time.time() - 600))
+    assert remove_stale_temps(target, in_use=lambda p: p == busy) == [old]
+    assert not old.exists() and young.exists() and busy.exists()
+    os.utime(young, (time.time() - 600, time.time() - 600))
+    write_json_atomic(target, {})  # every successful write cleans up after killed ones
+    assert not young.exists() and not busy.exists()
+
+
+@pytest.mark.parametrize(
+    "content, error, message",
+    [
+        (None, QGFError, r"x\.json does not exist; re-run it\."),
+        ("{not json", QGFError, r"x\.json is not valid JSON \(.* at line 1\); re-run it\."),
+        ("[1, 2]", SchemaMismatch, r"x\.json does not hold a JSON object"),
+        ('{"format": "qgf-labels", "version": 1}', SchemaMismatch, r"x\.json is not a qgf-thing file \(its format is 'qgf-labels'\)"),
+        ('{"format": "qgf-thing", "version": 3}', SchemaMismatch, r"x\.json is qgf-thing version 3, newer than the version 2 this qgf reads; upgrade qgf\."),
+        ('{"format": "qgf-thing", "version": 1}', SchemaMismatch, r"x\.json is qgf-thing version 1 but this qgf reads version 2; re-run it\."),
+        ('{"format": "qgf-thing"}', SchemaMismatch, r"version None"),
+    ],
+)
+def test_versioned_json_errors_are_one_sentence_naming_the_file(tmp_path, content, error, message):
+    path = tmp_path / "x.json"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(error, match=message) as info:
+        read_versioned_json(path, "qgf-thing", 2, fix="re-run it")
+    assert "\n" not in str(info.value)
+
+
+def test_versioned_json_reads_the_current_version(tmp_path):
+    path = tmp_path / "x.json"
+    write_json_atomic(path, {"format": "qgf-thing", "version": 2, "k": [1]})
+    assert read_versioned_json(path, "qgf-thing", 2, fix="re-run it")["k"] == [1]
