@@ -329,3 +329,43 @@ def test_served_episode_equals_the_in_process_one(recording, tiny_policy, tmp_pa
     served = np.stack([f["action"].numpy() for f in frames_of(open_dataset(root), 0)])
     local = np.stack([f["action"].numpy() for f in frames_of(open_dataset(recording), 1)])  # seed 7 + 1
     np.testing.assert_allclose(served, local, rtol=0, atol=1e-5)
+
+
+def test_parallel_workers_record_the_same_episodes_as_one_process(recording, tiny_policy_dir, tmp_path):
+    """--workers 2 runs episodes in spawned processes but seeds and writes them exactly like the serial
+    loop: the same frames, chunks and outcomes, in episode order (the fixture recorded seed 7 serially)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "parallel-run"
+    result = qgf(*record_args(root, tiny_policy_dir, "--episodes", "2", "--seed", "7", "--workers", "2"))
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    serial = LeRobotDataset("local/baseline-run", root=recording, video_backend="pyav")
+    parallel = LeRobotDataset("local/parallel-run", root=root, video_backend="pyav")
+    assert parallel.num_episodes == serial.num_episodes == 2
+    for episode in range(2):
+        a, b = frames_of(serial, episode), frames_of(parallel, episode)
+        assert len(a) == len(b)
+        for fa, fb in zip(a, b):
+            for key in ("observation.state", "action", "chunk.actions", "observation.images.wrist"):
+                assert np.array_equal(fa[key].numpy(), fb[key].numpy()), (episode, key)
+    sessions = [json.loads((r / "qgf_session.json").read_text()) for r in (recording, root)]
+    outcomes = [[(e["seed"], e["sim_outcome"], e["steps"]) for e in s["episodes"]] for s in sessions]
+    assert outcomes[0] == outcomes[1]
+
+
+def test_scene_repeats_share_the_scene_but_not_the_noise(tiny_policy_dir, tmp_path):
+    """--scene-repeats 2: episodes 0 and 1 start from the same scene (same first observation) and draw
+    different sampler noise (different first chunk); episode 2 is the next scene."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "repeats"
+    result = qgf(*record_args(root, tiny_policy_dir, "--episodes", "3", "--seed", "5", "--scene-repeats", "2", "--timeout-s", "1"))
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    dataset = LeRobotDataset("local/repeats", root=root, video_backend="pyav")
+    first = [frames_of(dataset, e)[0] for e in range(3)]
+    assert np.array_equal(first[0]["observation.images.body"].numpy(), first[1]["observation.images.body"].numpy())
+    assert not np.array_equal(first[0]["chunk.actions"].numpy(), first[1]["chunk.actions"].numpy())
+    assert not np.array_equal(first[0]["observation.images.body"].numpy(), first[2]["observation.images.body"].numpy())
+    session = json.loads((root / "qgf_session.json").read_text())
+    assert [e["seed"] for e in session["episodes"]] == [5, 5, 6]
+    assert session["extra"]["scene_repeats"] == 2

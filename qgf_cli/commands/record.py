@@ -5,15 +5,19 @@ from __future__ import annotations
 import math
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
-from qgf_cli.options import BetaOpt, CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt
+from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt, guidance_options
 
 
 def default_condition(critic: str | None, beta: float) -> str:
     return f"qgf-beta{beta:g}" if critic is not None else "baseline"
+
+
+if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 
 def default_name(condition: str) -> str:
@@ -21,12 +25,12 @@ def default_name(condition: str) -> str:
     return f"{safe}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
 
+@guidance_options
 def command(
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record (appended after existing ones with --resume).")] = 10,
     name: Annotated[Optional[str], typer.Option("--name", help="Session name: the dataset goes to data/raw/<name> (default: condition + timestamp).", show_default=False)] = None,
     policy: PolicyOpt = None,
     critic: CriticOpt = None,
-    beta: BetaOpt = 2.0,
     condition: Annotated[Optional[str], typer.Option("--condition", help="Free-text tag stored with the data (default: baseline, or qgf-beta<beta> with a critic).", show_default=False)] = None,
     distractor: Annotated[bool, typer.Option("--distractor", help="Simulator: put the yellow tape-measure distractor into the scene.")] = False,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Session seed: episode i uses seed + i for the scene and the sampler noise (default 0; with --resume the stored one).", show_default=False)] = None,
@@ -40,6 +44,10 @@ def command(
     robot_config: Annotated[Optional[Path], typer.Option("--robot-config", help="A lerobot RobotConfig file (json/yaml, as lerobot-record uses) to record on a robot instead of the simulator.", show_default=False)] = None,
     server: Annotated[Optional[str], typer.Option("--server", help="Get chunks from a `qgf serve` server at HOST:PORT instead of running the policy here.", show_default=False)] = None,
     video: Annotated[Optional[bool], typer.Option("--video/--no-video", help="Store cameras as videos (default: images in the simulator, videos on a robot).", show_default=False)] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Simulator: run episodes in this many processes (one per core); episodes are still seeded and written in order.")] = 1,
+    scene_repeats: Annotated[int, typer.Option("--scene-repeats", min=1, help="Simulator: K consecutive episodes share a scene, each with its own sampler noise (contrast for critic data).")] = 1,
+    noise_scale: Annotated[float, typer.Option("--noise-scale", help="Multiply the sampler's initial noise (>1 widens its draws: exploration for critic data; record it as its own --condition).")] = 1.0,
+    guidance: GuidanceConfig | None = None,
     outcome_from: Annotated[Optional[str], typer.Option("--outcome-from", help="Robot: answer the end-of-episode questions from this comma-separated list (e.g. success,failure) instead of asking.", show_default=False, hidden=True)] = None,
 ) -> None:
     """Record episodes of the frozen policy (or, with --critic, of the guided sampler) into a LeRobotDataset.
@@ -52,6 +60,10 @@ def command(
     Example: qgf record --episodes 40 --seed 100000
 
     Example: qgf record --episodes 40 --critic latest --beta 2 --seed 100000
+
+    Example: qgf record --episodes 500 --workers 2 --scene-repeats 4 --condition critic-data --seed 0
+
+    Example: qgf record --episodes 200 --critic latest --best-of-n 8 --best-of-n-unguided --workers 2 --seed 100000
     """
     from rich.console import Console
 
@@ -59,6 +71,7 @@ def command(
     from qgf_core.paths import raw_dir, resolve_critic
 
     console = Console(stderr=True)
+    beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
     critic_dir = resolve_critic(critic, data_dir)
     if server is not None and critic is not None:
         raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
@@ -72,10 +85,11 @@ def command(
     from qgf_core.rollouts.recorder import RecordRequest, record
 
     request = RecordRequest(
-        root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, beta=beta if critic_dir is not None else None,
+        root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, guidance=guidance if critic_dir is not None else None,
         condition=condition or (None if server is not None else default_condition(critic, beta)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
+        workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale,
     )
     figures = record(request, console=console)
     rate = f"{figures.successes}/{figures.done}"

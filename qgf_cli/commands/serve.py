@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
-from qgf_cli.options import BetaOpt, CriticOpt, DataDirOpt, DeviceOpt
+from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, guidance_options
+
+if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 
+@guidance_options
 def command(
-    beta: BetaOpt = 2.0,
     critic: CriticOpt = "latest",
     no_critic: Annotated[bool, typer.Option("--no-critic", help="Serve the frozen policy unguided (the baseline), from the same server.")] = False,
     policy: Annotated[
@@ -23,7 +26,7 @@ def command(
     port: Annotated[int, typer.Option("--port", help="TCP port (8080 is what lerobot's robot_client expects by default; 0: any free port).")] = 8080,
     device: DeviceOpt = "auto",
     allow_remote: Annotated[
-        bool, typer.Option("--allow-remote", help="Allow a non-loopback --host. The protocol unpickles payloads: trusted networks only.")
+        bool, typer.Option("--allow-remote", help="Allow a non-loopback --host. The protocol has no authentication: trusted networks only.")
     ] = False,
     log_every: Annotated[int, typer.Option("--log-every", help="Print a summary line (chunks/s, latency, Q) every N chunks; 0: only at the end.")] = 10,
     log_file: Annotated[
@@ -33,23 +36,7 @@ def command(
         Optional[int], typer.Option("--seed", help="Seed of the sampler noise, reset for each client (default: fresh noise).", show_default=False)
     ] = None,
     fps: Annotated[int, typer.Option("--fps", help="Robot control rate; spaces the timestamps of the returned actions.")] = 15,
-    clip_norm: Annotated[float, typer.Option("--clip-norm", help="Clip the critic gradient to this L2 norm per chunk (0: no clipping).")] = 1.0,
-    last_k_steps: Annotated[
-        Optional[int], typer.Option("--last-k-steps", help="Guide only the last K of the flow steps (default: all).", show_default=False)
-    ] = None,
-    ensemble: Annotated[str, typer.Option("--ensemble", help="How critic ensemble members combine: mean or mean_minus_std.")] = "mean",
-    ensemble_std_k: Annotated[float, typer.Option("--ensemble-std-k", help="k in mean - k*std for --ensemble mean_minus_std.")] = 1.0,
-    gate: Annotated[bool, typer.Option("--gate/--no-gate", help="Scale guidance by exp(-alpha * ensemble std), at least m_min (needs K > 1).")] = False,
-    gate_alpha: Annotated[float, typer.Option("--gate-alpha", help="alpha of the disagreement gate.")] = 1.0,
-    gate_m_min: Annotated[float, typer.Option("--gate-m-min", help="Lower bound m_min of the disagreement gate.")] = 0.1,
-    best_of_n: Annotated[int, typer.Option("--best-of-n", help="Sample N chunks per observation and return the critic's best (1: off).")] = 1,
-    best_of_n_unguided: Annotated[
-        bool, typer.Option("--best-of-n-unguided", help="Best-of-N over plain SmolVLA samples (V-GPS style) instead of guided ones.")
-    ] = False,
-    diagnose_unguided: Annotated[
-        bool,
-        typer.Option("--diagnose-unguided/--no-diagnose-unguided", help="Also score the unguided chunk from the same noise (Q before guidance)."),
-    ] = True,
+    guidance: GuidanceConfig | None = None,
     data_dir: DataDirOpt = None,
 ) -> None:
     """Serve the frozen SmolVLA, guided by the critic, to lerobot's stock robot_client (any lerobot robot).
@@ -68,23 +55,10 @@ def command(
     from rich.console import Console
     from rich.markup import escape
 
-    from qgf_core.guidance import GuidanceConfig
     from qgf_core.serve import SERVED_POLICY, ServeConfig
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one line per message, even in a pipe
-    guidance = GuidanceConfig(
-        beta=beta,
-        clip_norm=clip_norm if clip_norm > 0 and math.isfinite(clip_norm) else None,
-        last_k_steps=last_k_steps,
-        ensemble_aggregation=ensemble,
-        ensemble_std_k=ensemble_std_k,
-        gate=gate,
-        gate_alpha=gate_alpha,
-        gate_m_min=gate_m_min,
-        best_of_n=best_of_n,
-        best_of_n_guided=not best_of_n_unguided,
-        diagnose_unguided=diagnose_unguided,
-    )
+    beta = guidance.beta
     config = ServeConfig(
         host=host, port=port, allow_remote=allow_remote, policy=policy, critic=None if no_critic else (critic or "latest"),
         guidance=guidance, device=device, fps=fps, log_every=log_every, log_path=log_file, data_dir=data_dir, noise_seed=seed,
@@ -126,3 +100,8 @@ def command(
         console.print("Stopping: finishing in-flight requests...")
         running.stop()
         console.print(f"Stopped. {escape(running.servicer.chunk_log.summary())}")
+    log = running.servicer.chunk_log
+    if log.lost_lines:  # every chunk was served; the log that records them is incomplete
+        from qgf_core.errors import QGFError
+
+        raise QGFError(f"{log.lost_lines} line(s) of the chunk log {log.path} could not be written ({log.write_error}); the log is incomplete.")

@@ -33,10 +33,12 @@ class GuidanceConfig:
     diagnose_unguided: bool = True  # also sample the unguided chunk from the same noise, in the same batch, for q_unguided
 
     def __post_init__(self) -> None:
+        if self.clip_norm is not None and (self.clip_norm == 0 or self.clip_norm == float("inf")):
+            self.clip_norm = None  # 0 or inf on the command line: no clipping
         if not (self.beta > 0):  # also refuses NaN
             raise QGFError(f"Guidance beta must be > 0 (got {self.beta}); use inf to disable guidance.")
         if self.clip_norm is not None and not (self.clip_norm > 0):
-            raise QGFError(f"Guidance clip_norm must be > 0 or None (got {self.clip_norm}).")
+            raise QGFError(f"Guidance clip_norm must be > 0, or 0 for no clipping (got {self.clip_norm}).")
         if self.last_k_steps is not None and self.last_k_steps < 1:
             raise QGFError(f"Guidance last_k_steps must be >= 1 or None (got {self.last_k_steps}).")
         if self.ensemble_aggregation not in AGGREGATIONS:

@@ -44,8 +44,14 @@ class RecordConfig:
     timeout_s: float = 180.0  # the paper's clock: seconds from the first motion until a timeout
     fps: int = FPS  # control rate (frames per second)
     task: str = "put the water bottle into the box"  # language instruction given to the policy
+    scene_repeats: int = 1  # simulator: K episodes in a row share a scene, each with its own sampler noise
+    workers: int = 1  # simulator: episodes run in this many processes, written in episode order
 
     def __post_init__(self) -> None:
+        if self.scene_repeats < 1:
+            raise QGFError(f"--scene-repeats must be at least 1 (got {self.scene_repeats}).")
+        if self.workers < 1:
+            raise QGFError(f"--workers must be at least 1 (got {self.workers}).")
         if self.episodes < 1:
             raise QGFError(f"--episodes must be at least 1 (got {self.episodes}).")
         if not 1 <= self.replan_every <= 50:
@@ -80,8 +86,15 @@ class EpisodeResult:
     wall_s: float = 0.0  # wall time of the episode (recording included, saving excluded)
 
 
-def episode_seed(session_seed: int, episode_index: int) -> int:
-    """Seeds are consecutive, so the same --seed gives the same scenes across conditions (paired episodes)."""
+def episode_seed(session_seed: int, episode_index: int, scene_repeats: int = 1) -> int:
+    """The scene seed of an episode. Seeds are consecutive, so the same --seed gives the same scenes
+    across conditions (paired episodes); with scene_repeats K, K episodes in a row share one scene."""
+    return int(session_seed) + int(episode_index) // max(1, int(scene_repeats))
+
+
+def noise_seed(session_seed: int, episode_index: int) -> int:
+    """The sampler-noise seed of an episode: seed + index, so repeated scenes still get their own noise
+    (and with one episode per scene it equals the scene seed, as sessions before scene repeats had)."""
     return int(session_seed) + int(episode_index)
 
 
@@ -124,13 +137,16 @@ class SimEmbodiment:
 
 
 def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: int, config: RecordConfig,
-                on_frame: Callable[[int, float], None] | None = None) -> EpisodeResult:
-    """One episode into the writer's buffer (not saved yet). See the module docstring for the steps."""
+                on_frame: Callable[[int, float], None] | None = None, noise: int | None = None) -> EpisodeResult:
+    """One episode into the writer's buffer (not saved yet). See the module docstring for the steps.
+
+    seed: the scene seed; noise: the sampler-noise seed (default: the scene seed).
+    """
     started = time.perf_counter()
     observation = embodiment.reset(seed)
     start_episode = getattr(source, "start_episode", None)
     if start_episode is not None:
-        start_episode(seed)
+        start_episode(seed if noise is None else noise)
     queue: list[np.ndarray] = []
     result = EpisodeResult(outcome="timeout", label_source="clock", steps=0, duration_s=0.0, first_motion_frame=0)
     clock_start: float | None = None
@@ -261,30 +277,104 @@ def record_session(
     config: RecordConfig,
     on_episode: Callable[[SessionProgress], None] | None = None,
     on_frame: Callable[[SessionProgress, int, float], None] | None = None,
+    episode_factory: Callable[[], tuple[Embodiment, ChunkSource]] | None = None,
 ) -> SessionProgress:
-    """Record `config.episodes` episodes after those already in the dataset; returns the figures."""
+    """Record `config.episodes` episodes after those already in the dataset; returns the figures.
+
+    With `config.workers > 1` and an `episode_factory` (a picklable callable that builds an
+    (embodiment, source) pair in a fresh process), episodes run in parallel worker processes; they
+    are seeded like the serial loop and written in episode order, so the dataset is the same.
+    """
     root = writer.root
     figures = SessionProgress()
+
+    def finished(result: EpisodeResult, seed: int | None) -> None:
+        save_episode(root, writer, session, result, seed)
+        figures.done += 1
+        figures.successes += result.outcome == "success"
+        figures.steps += result.steps
+        figures.wall_s += result.wall_s
+        figures.results.append(result)
+        if on_episode is not None:
+            on_episode(figures)
+
     with sigterm_as_interrupt():
+        if config.workers > 1 and episode_factory is not None:
+            _record_parallel(writer, config, episode_factory, finished)
+            return figures
         for _ in range(config.episodes):
             index = writer.num_episodes
             embodiment.episode_index = index
-            seed = episode_seed(config.seed, index) if embodiment.source == "sim" else None
+            scene = episode_seed(config.seed, index, config.scene_repeats)
             try:
                 live = None if on_frame is None else (lambda frames, wall: on_frame(figures, frames, wall))
-                result = run_episode(embodiment, source, writer, seed=episode_seed(config.seed, index), config=config, on_frame=live)
+                result = run_episode(embodiment, source, writer, seed=scene, config=config, on_frame=live,
+                                     noise=noise_seed(config.seed, index))
             except BaseException:
                 writer.discard_episode()  # the episode in progress is dropped; saved ones stay
                 raise
-            save_episode(root, writer, session, result, seed)
-            figures.done += 1
-            figures.successes += result.outcome == "success"
-            figures.steps += result.steps
-            figures.wall_s += result.wall_s
-            figures.results.append(result)
-            if on_episode is not None:
-                on_episode(figures)
+            finished(result, scene if embodiment.source == "sim" else None)
     return figures
+
+
+class _FrameBuffer:
+    """Stands in for the dataset writer inside a worker process: keeps the episode's frames to send back."""
+
+    def __init__(self):
+        self.frames: list[dict] = []
+
+    def add_frame(self, frame: dict) -> None:
+        self.frames.append(frame)
+
+
+_WORKER: dict = {}
+
+
+def _worker_start(factory) -> None:
+    """Worker process start-up: build this process's own simulator and chunk source once."""
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker; more threads only fight each other
+    embodiment, source = factory()
+    _WORKER.update(embodiment=embodiment, source=source)
+
+
+def _worker_episode(job: tuple[int, int, int, RecordConfig]) -> tuple[int, list[dict], EpisodeResult]:
+    index, scene, noise, config = job
+    buffer = _FrameBuffer()
+    embodiment = _WORKER["embodiment"]
+    embodiment.episode_index = index
+    result = run_episode(embodiment, _WORKER["source"], buffer, seed=scene, config=config, noise=noise)
+    return index, buffer.frames, result
+
+
+def _record_parallel(writer, config: RecordConfig, factory, finished: Callable[[EpisodeResult, int | None], None]) -> None:
+    """Episodes in `config.workers` processes (spawned: no inherited rendering context or torch threads),
+    each seeded exactly as the serial loop seeds it, and written here strictly in episode order."""
+    import multiprocessing as mp
+
+    first = writer.num_episodes
+    jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i), config)
+            for i in range(first, first + config.episodes)]
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(processes=min(config.workers, len(jobs)), initializer=_worker_start, initargs=(factory,))
+    try:
+        for index, frames, result in pool.imap(_worker_episode, jobs):  # in order, while later ones run
+            if index != writer.num_episodes:
+                raise QGFError(f"Episode {index} came back out of order (the dataset holds {writer.num_episodes}); nothing after it was written.")
+            try:
+                for frame in frames:
+                    writer.add_frame(frame)
+            except BaseException:
+                writer.discard_episode()
+                raise
+            finished(result, jobs[index - first][1])
+        pool.close()
+    except BaseException:
+        pool.terminate()  # unfinished episodes are dropped; every written one stays
+        raise
+    finally:
+        pool.join()
 
 
 # Fields of a session that must agree when --resume appends to it (field, how to name it to the user).
@@ -322,6 +412,12 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
                 f"{root} was recorded with {option} {getattr(stored, name)!r}, this run has {getattr(wanted, name)!r}; "
                 "use the same settings to --resume or record into a new --name."
             )
+    for key, option, default in (("scene_repeats", "--scene-repeats", 1), ("noise_scale", "--noise-scale", 1.0)):
+        if stored.extra.get(key, default) != wanted.extra.get(key, default):
+            raise QGFError(
+                f"{root} was recorded with {option} {stored.extra.get(key, default)!r}, this run has {wanted.extra.get(key, default)!r}; "
+                "use the same settings to --resume or record into a new --name."
+            )
     if seed is not None and seed != stored.seed:
         raise QGFError(f"{root} was recorded with --seed {stored.seed}; leave --seed out (or pass {stored.seed}) to --resume.")
     known = {e.episode_index for e in stored.episodes}
@@ -331,7 +427,7 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
             label = labels.get(index)
             stored.episodes.append(EpisodeRecord(
                 episode_index=index,
-                seed=episode_seed(stored.seed, index) if stored.source == "sim" else None,
+                seed=episode_seed(stored.seed, index, stored.extra.get("scene_repeats", 1)) if stored.source == "sim" else None,
                 sim_outcome=label.outcome if label is not None and label.source != "operator" else None,
                 duration_s=round(length / stored.fps, 4), steps=length,
             ))
@@ -355,7 +451,7 @@ class RecordRequest:
     episodes: int = 10  # episodes to record in this run
     policy: str | None = None  # checkpoint dir or hub id; None: the shipped simulator policy
     critic_dir: Path | None = None  # critic directory; None records the frozen baseline
-    beta: float | None = None  # guidance strength (only with a critic)
+    guidance: "GuidanceConfig | None" = None  # how the critic steers (beta, clip, ensemble, gate, best-of-N); None: the paper's defaults
     condition: str | None = None  # free-text tag stored in the session (None: baseline or qgf-beta<beta>)
     distractor: bool = False  # simulator tape-measure distractor
     seed: int | None = None  # session seed (None: 0, or the stored one with resume)
@@ -367,6 +463,9 @@ class RecordRequest:
     robot_config: Path | None = None  # lerobot RobotConfig file: record on that robot
     server: str | None = None  # HOST:PORT of `qgf serve`: chunks come from there
     video: bool | None = None  # cameras as videos (None: images in sim, videos on a robot)
+    workers: int = 1  # simulator: parallel episode processes (episodes still seeded and written in order)
+    scene_repeats: int = 1  # simulator: K consecutive episodes share a scene (each its own sampler noise)
+    noise_scale: float = 1.0  # multiply the sampler's initial noise (exploration for critic data; 1: stock)
     outcome_from: list[str] | None = None  # robot: scripted operator answers (tests, unattended runs)
     prompt: Callable[[str], str] | None = None  # robot: how the operator is asked (default: the terminal)
     operator_stop: Callable[[int, float], bool] | None = None  # robot: scripted "end this episode now" (episode, s since first motion)
@@ -408,18 +507,53 @@ def _chunk_source(request: RecordRequest, seed: int):
 
     device = resolve_device(request.device)
     policy = load_policy(request.policy, device=device)
-    critic = guidance = critic_id = None
-    if request.critic_dir is not None:
-        from qgf_core.critic import critic_identity, load_critic
-        from qgf_core.guidance import GuidanceConfig
-
-        critic = load_critic(request.critic_dir, policy=policy.identity, token_form=policy.token_form, device=device)
-        guidance = GuidanceConfig(beta=float(request.beta if request.beta is not None else 2.0))
-        critic_id = critic_identity(request.critic_dir)
+    critic, guidance, critic_id = _load_critic(request, policy, device)
     from qgf_core.rollouts.sources import LocalPolicySource
 
-    source = LocalPolicySource(policy, critic=critic, guidance=guidance, seed=seed)
+    source = LocalPolicySource(policy, critic=critic, guidance=guidance, seed=seed, noise_scale=request.noise_scale)
     return source, policy.identity, critic_id, (guidance.to_dict() if guidance else None), list(policy.camera_keys)
+
+
+def _load_critic(request: RecordRequest, policy, device: str):
+    """(critic or None, GuidanceConfig or None, critic identity or None) for an in-process source."""
+    if request.critic_dir is None:
+        return None, None, None
+    from qgf_core.critic import critic_identity, load_critic
+    from qgf_core.guidance import GuidanceConfig
+
+    critic = load_critic(request.critic_dir, policy=policy.identity, token_form=policy.token_form, device=device)
+    return critic, request.guidance or GuidanceConfig(), critic_identity(request.critic_dir)
+
+
+@dataclass
+class SimEpisodeFactory:
+    """Builds (simulator embodiment, in-process chunk source) in a worker process: picklable settings only."""
+
+    policy: str | None
+    critic_dir: Path | None
+    guidance: dict | None
+    device: str
+    seed: int
+    noise_scale: float
+    image_size: int
+    distractor: bool
+    timeout_s: float
+
+    def __call__(self):
+        from qgf_core.device import resolve_device
+        from qgf_core.guidance import GuidanceConfig
+        from qgf_core.policy import load_policy
+        from qgf_core.rollouts.sources import LocalPolicySource
+        from qgf_core.sim import BottleToBoxEnv, SimConfig
+
+        device = resolve_device(self.device)
+        policy = load_policy(self.policy, device=device)
+        request = RecordRequest(root=Path("."), critic_dir=self.critic_dir,
+                                guidance=GuidanceConfig.from_dict(self.guidance) if self.guidance else None)
+        critic, guidance, _ = _load_critic(request, policy, device)
+        source = LocalPolicySource(policy, critic=critic, guidance=guidance, seed=self.seed, noise_scale=self.noise_scale)
+        env = BottleToBoxEnv(SimConfig(image_size=self.image_size, distractor=self.distractor, timeout_s=self.timeout_s))
+        return SimEmbodiment(env), source
 
 
 def _embodiment(request: RecordRequest, use_videos: bool | None):
@@ -462,10 +596,21 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     if request.resume and seed is None:
         seed = read_session(request.root).seed
     seed = 0 if seed is None else int(seed)
-    config = RecordConfig(episodes=request.episodes, seed=seed, replan_every=request.replan_every, timeout_s=request.timeout_s)
+    parallel = request.workers > 1 and request.robot_config is None and request.server is None
+    config = RecordConfig(episodes=request.episodes, seed=seed, replan_every=request.replan_every, timeout_s=request.timeout_s,
+                          scene_repeats=request.scene_repeats, workers=request.workers if parallel else 1)
+    if request.noise_scale != 1.0 and request.server is not None:
+        raise QGFError("--noise-scale applies to the in-process sampler; leave it out with --server.")
+    if not (request.noise_scale > 0) or request.noise_scale == float("inf"):
+        raise QGFError(f"--noise-scale must be a positive number (got {request.noise_scale}).")
     source, policy_id, critic_id, guidance, policy_cameras = _chunk_source(request, seed)
     embodiment, features, robot_type = _embodiment(request, request.video)
-    beta = request.beta if request.server is None else (guidance or {}).get("beta")
+    factory = None
+    if parallel:
+        factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
+                                    seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
+                                    distractor=request.distractor, timeout_s=request.timeout_s)
+    beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
     condition = request.condition or (f"qgf-beta{beta:g}" if critic_id is not None else "baseline")
     try:
@@ -479,7 +624,9 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
             replan_every=request.replan_every, timeout_s=request.timeout_s, fps=FPS, source=embodiment.source,
             distractor=request.distractor if embodiment.source == "sim" else False,
             extra={k: v for k, v in {"server": request.server, "robot_type": robot_type,
-                                     "robot_config": str(request.robot_config) if request.robot_config else None}.items() if v},
+                                     "robot_config": str(request.robot_config) if request.robot_config else None,
+                                     "scene_repeats": request.scene_repeats if request.scene_repeats != 1 else None,
+                                     "noise_scale": request.noise_scale if request.noise_scale != 1.0 else None}.items() if v},
             qgf_version=__version__,
         )
         writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume)
@@ -498,7 +645,8 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                 rate = (figures.steps + frames) / max(figures.wall_s + wall_s, 1e-9)
                 bar.update(task, info=f"{figures.successes} successes, {rate:.0f} steps/s (episode frame {frames})")
 
-            return record_session(embodiment, source, writer, session, config, on_episode=on_episode, on_frame=on_frame)
+            return record_session(embodiment, source, writer, session, config, on_episode=on_episode,
+                                  on_frame=None if parallel else on_frame, episode_factory=factory)
     finally:
         for part in (embodiment, source):
             close = getattr(part, "close", None)
