@@ -14,20 +14,12 @@ Results: benchmarks/results/chunks.json.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import platform
-import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+from _common import environment, parser, set_threads, write_result
 
 BASE_TOKENS = (128, 960)  # smolvla_base, two 512 px cameras
 
@@ -101,22 +93,20 @@ def make_bench_recording(root: Path, episodes: int, length: int, hw: int, replan
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__, "chunks", threads=1, device="cpu")
     ap.add_argument("--episodes", type=int, default=6, help="episodes in the synthetic recording")
     ap.add_argument("--length", type=int, default=150, help="frames per episode (15 Hz)")
     ap.add_argument("--replan", type=int, default=10, help="a chunk every K frames")
     ap.add_argument("--hw", type=int, default=128, help="camera image height = width")
     ap.add_argument("--batch-size", type=int, default=32, help="extract batch size")
-    ap.add_argument("--device", default="cpu", help="torch device for extract")
     ap.add_argument("--images", choices=("synthetic", "sim"), default="synthetic",
                     help="camera content: synthetic (gradient, moving block, +-4 noise) or renders of the built-in simulator")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "chunks.json"))
     args = ap.parse_args()
 
     import h5py
     import torch
 
-    torch.set_num_threads(1)
+    set_threads(args.threads)
     from qgf_core.chunks.align import align
     from qgf_core.chunks.extract import extract
     from qgf_core.policy import build_tiny_policy, load_policy
@@ -142,8 +132,8 @@ def main() -> None:
     per_k = 1000 / chunks
     base_token_bytes = frames * BASE_TOKENS[0] * BASE_TOKENS[1] * 2
     result = {
-        "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, torch threads 1, device {args.device}",
+        "benchmark": "chunks",
+        "environment": environment(args.device),
         "setup": vars(args) | {"frames": frames, "chunks": chunks, "image_content": "built-in simulator renders" if args.images == "sim" else "synthetic (gradient, moving block, +-4 noise)"},
         "recording_write_s": round(record_s, 2),
         "align": {"frames": a.frames, "write_s": round(a.write_seconds, 3), "frames_per_s": round(a.frames_per_s, 1),
@@ -162,11 +152,8 @@ def main() -> None:
                     f"images at {args.hw} px (smolvla_base cameras are usually larger)",
         },
     }
-    print(json.dumps(result, indent=2))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out}", file=sys.stderr)
+    print(json.dumps(result, indent=2, default=str))
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -22,10 +22,7 @@ benchmarks/results/guidance.json.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -33,9 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _common import REPO, environment, parser, set_threads, write_result
 
 
 def import_seconds(module: str) -> float:
@@ -110,21 +105,17 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> d
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__, "guidance", threads=1)
     ap.add_argument("--skip-full", action="store_true", help="skip the full smolvla_base architecture (~450 M parameters)")
     ap.add_argument("--reps-tiny", type=int, default=10, help="timed rounds for the tiny policy")
     ap.add_argument("--reps-full", type=int, default=2, help="timed rounds for the full architecture (~5-10 s per chunk on CPU)")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: no oversubscription on a shared machine)")
     ap.add_argument("--skip-tiny", action="store_true", help="skip the tiny policy")
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "guidance.json")
     args = ap.parse_args()
 
-    import torch
-
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     result = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch_threads": args.threads,
-                    "torch": torch.__version__, "load_average_start": os.getloadavg()},
+        "benchmark": "guidance",
+        "environment": environment("cpu"),
         "import_s": {
             "qgf_core.policy (lazy API)": import_seconds("qgf_core.policy"),
             "qgf_core.policy.frozen (torch + lerobot smolvla)": import_seconds("qgf_core.policy.frozen"),
@@ -152,7 +143,7 @@ def main() -> None:
         full = FrozenPolicy(*make_smolvla(SMOLVLA_BASE_SIZES, expert_width_multiplier=0.75, seed=0), device="cpu")
         result["full_build_s"] = time.perf_counter() - t
         result["policies"].append(bench_policy("smolvla_base-architecture (random weights)", full, args.reps_full, warmup=1))
-    result["machine"]["load_average_end"] = os.getloadavg()
+    result["environment"]["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
 
     print()
     print("median process CPU time per chunk (1 torch thread):")
@@ -163,11 +154,7 @@ def main() -> None:
               f"{m['guided+diag'] * 1e3:>8.0f}ms {m['guided-last3'] * 1e3:>8.0f}ms {m['best-of-4'] * 1e3:>8.0f}ms "
               f"{r['ratio_guided_vs_unguided']:>10.3f} {r['ratio_guided_diag_vs_unguided']:>10.3f} "
               f"{r['ratio_guided_last3_vs_unguided']:>10.3f} {r['ratio_best_of_4_vs_unguided']:>10.3f}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = args.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(result, indent=2))
-    os.replace(tmp_out, args.out)
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -15,16 +15,13 @@ Writes benchmarks/results/record.json (atomically).
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import environment, parser, set_threads, write_result
 
 
 class TimedSource:
@@ -70,22 +67,17 @@ def critic_for_bench(spec: str | None, policy, work: Path) -> tuple[Path, str]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per condition")
-    parser.add_argument("--timeout-s", type=float, default=10.0, help="episode clock (simulated seconds)")
-    parser.add_argument("--replan-every", type=int, default=50)
-    parser.add_argument("--beta", type=float, default=2.0)
-    parser.add_argument("--policy", default=None)
-    parser.add_argument("--critic", default=None)
-    parser.add_argument("--seed", type=int, default=100_000)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "record.json")
-    args = parser.parse_args()
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    ap = parser(__doc__, "record", threads=1)
+    ap.add_argument("--episodes", type=int, default=4, help="episodes per condition")
+    ap.add_argument("--timeout-s", type=float, default=10.0, help="episode clock (simulated seconds)")
+    ap.add_argument("--replan-every", type=int, default=50)
+    ap.add_argument("--beta", type=float, default=2.0)
+    ap.add_argument("--policy", default=None)
+    ap.add_argument("--critic", default=None)
+    ap.add_argument("--seed", type=int, default=100_000)
+    args = ap.parse_args()
 
-    import torch
-
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     from qgf_core import __version__
     from qgf_core.critic import critic_identity, load_critic
     from qgf_core.guidance import GuidanceConfig
@@ -163,12 +155,9 @@ def main() -> None:
     base, guided = summary["baseline"], summary[f"qgf-beta{args.beta:g}"]
     print(f"guided / baseline: {guided['wall_ms_per_frame'] / base['wall_ms_per_frame']:.2f}x wall per frame, "
           f"{guided['chunk_ms_median'] / base['chunk_ms_median']:.2f}x chunk latency")
-    payload = {"benchmark": "record", "machine": platform.node(), "cpus": os.cpu_count(), "policy": policy_name,
+    payload = {"benchmark": "record", "environment": environment("cpu"), "policy": policy_name,
                "critic": critic_name, "args": {k: str(v) for k, v in vars(args).items()}, "summary": summary}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    os.replace(tmp, args.out)
+    write_result(args.out, payload)
 
 
 if __name__ == "__main__":

@@ -18,19 +18,13 @@ and the servers' own per-chunk split (policy vs guidance ms) from their JSONL lo
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import platform
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _common import environment, parser, set_threads, write_result
 TASK = "put the water bottle into the box"
 
 
@@ -58,20 +52,17 @@ def server_split(log_path: Path, skip: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__, "serve", threads=1, device="cpu")
     ap.add_argument("--requests", type=int, default=20, help="timed requests per condition")
     ap.add_argument("--warmup", type=int, default=3, help="untimed requests per condition first")
-    ap.add_argument("--device", default="cpu", help="torch device of policy and critic")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--critic-dim", type=int, default=256, help="critic width (paper: 256)")
     ap.add_argument("--critic-layers", type=int, default=3, help="critic encoder layers (paper: 3)")
-    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "serve.json")
     args = ap.parse_args()
 
     import numpy as np
     import torch
 
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     from qgf_core.critic import CriticConfig, build_critic, save_critic
     from qgf_core.guidance import GuidanceConfig
     from qgf_core.policy import build_tiny_policy, load_policy
@@ -156,17 +147,11 @@ def main() -> None:
         "torch_threads": args.threads,
         "requests": args.requests,
         "warmup": args.warmup,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
-                    "torch": torch.__version__, "cuda": torch.cuda.get_device_name(0) if args.device.startswith("cuda") else None},
-        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "environment": environment(args.device),
         "results": results,
         "ratios": ratios,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = args.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(payload, indent=2) + "\n")
-    os.replace(tmp_out, args.out)
-    console.print(f"wrote {args.out}")
+    write_result(args.out, payload)
 
 
 if __name__ == "__main__":

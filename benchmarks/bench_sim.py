@@ -13,14 +13,10 @@ Writes benchmarks/results/sim.json (atomically).
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import platform
 import time
-from pathlib import Path
 
-import numpy as np
+from _common import environment, parser, write_result
 
 
 def run(config, seeds) -> dict:
@@ -80,11 +76,10 @@ def run(config, seeds) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=50, help="expert episodes at the default settings")
-    parser.add_argument("--compare-episodes", type=int, default=3, help="episodes per side-by-side setting (0: skip)")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sim.json")
-    args = parser.parse_args()
+    ap = parser(__doc__, "sim")
+    ap.add_argument("--episodes", type=int, default=50, help="expert episodes at the default settings")
+    ap.add_argument("--compare-episodes", type=int, default=3, help="episodes per side-by-side setting (0: skip)")
+    args = ap.parse_args()
 
     from qgf_core.sim import SimConfig
     from qgf_core.sim.rendering import select_backend
@@ -127,18 +122,13 @@ def main() -> None:
 
     result = {
         "benchmark": "sim",
-        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg_1m": os.getloadavg()[0]},
+        "environment": environment(),
         "backend": backend,
         "command": f"benchmarks/bench_sim.py --episodes {args.episodes} --compare-episodes {args.compare_episodes}",
         "default": main_run,
         "comparison": comparison,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
-    os.replace(tmp, args.out)
-    print(f"\nwrote {args.out}")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -12,19 +12,11 @@ ChunkDataset loader, and extrapolates the time of one epoch over the paper's 7,9
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
-import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-sys.path.insert(0, str(ROOT))
+from _common import environment, parser, read_result, set_threads, write_result
 
 PAPER_TRAIN_CHUNKS = 7970
 
@@ -90,19 +82,15 @@ def measure(token_shape, steps: int, warmup: int, device: str, workdir: Path) ->
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20, help="timed IQL steps per token shape")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed steps first (allocator, first-call imports)")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train.json")
-    args = parser.parse_args()
+    ap = parser(__doc__, "train", threads=None, device="cpu")
+    ap.add_argument("--steps", type=int, default=20, help="timed IQL steps per token shape")
+    ap.add_argument("--warmup", type=int, default=3, help="untimed steps first (allocator, first-call imports)")
+    args = ap.parse_args()
 
-    import torch
+    import torch  # noqa: F401  (environment() reports its version and threads)
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    load_before = os.getloadavg()[0]
+    set_threads(args.threads)
+    env_before = environment(args.device)
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for token_shape in [(128, 64), (128, 960)]:
@@ -113,28 +101,18 @@ def main() -> None:
                 f"{row['step_ms']:7.1f} ms/step  {row['examples_per_cpu_s']:.1f} examples/CPU-s  data {100 * row['data_loading_share']:.0f}%  "
                 f"epoch of {PAPER_TRAIN_CHUNKS} chunks ~ {row['epoch_s_7970_chunks_extrapolated']:.0f} s (extrapolated)"
             )
-    device_name = torch.cuda.get_device_name(0) if args.device != "cpu" and torch.cuda.is_available() else platform.processor() or "cpu"
     report = {
         "benchmark": "bench_train",
         "critic": "paper size: 3 layers, width 256, 4 heads, dropout 0.1; one IQL step = Q, Qbar, V(s), V(s') forwards, Q and V backwards",
         "device": args.device,
-        "device_name": device_name,
-        "torch_threads": torch.get_num_threads(),
-        "cpu_count": os.cpu_count(),
-        "load_average_before": round(load_before, 2),
-        "torch": torch.__version__,
-        "measured_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "note": "epoch_s_7970_chunks_extrapolated = 7970 / examples_per_s (not measured); the machine is shared, see load_average_before; examples_per_cpu_s divides by this process's CPU time",
+        "environment": env_before,
+        "note": "epoch_s_7970_chunks_extrapolated = 7970 / examples_per_s (not measured); the machine is shared, see environment.load_average (taken before the runs); examples_per_cpu_s divides by this process's CPU time",
         "results": results,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    existing = json.loads(args.out.read_text()) if args.out.exists() else {}
+    existing = read_result(args.out)  # one run per device is kept
     runs = existing.get("runs", []) if isinstance(existing, dict) else []
     runs = [r for r in runs if r.get("device") != args.device] + [report]
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"runs": runs}, indent=2) + "\n")
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    write_result(args.out, {"runs": runs})
 
 
 if __name__ == "__main__":

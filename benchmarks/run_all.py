@@ -10,15 +10,14 @@ settings, collects the JSON each writes under benchmarks/results/, and writes be
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from _common import RESULTS, environment, read_result, write_result
+
 HERE = Path(__file__).parent
-RESULTS = HERE / "results"
 
 
 def run(script: str, *args: str) -> dict | None:
@@ -28,7 +27,7 @@ def run(script: str, *args: str) -> dict | None:
     t0 = time.time()
     rc = subprocess.call(cmd)
     print(f"  ({time.time() - t0:.0f} s, exit {rc})", flush=True)
-    return json.loads(out.read_text()) if rc == 0 and out.exists() else None
+    return read_result(out) if rc == 0 else None
 
 
 def _get(d, *keys):
@@ -72,10 +71,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="skip the full smolvla_base architecture; fewer repetitions")
     args = ap.parse_args()
-    RESULTS.mkdir(parents=True, exist_ok=True)
     results = {
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "processor": platform.processor()},
-        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "environment": environment(),
         "guidance": run("bench_guidance.py", "--reps-tiny", "3" if args.quick else "10", *(["--skip-full"] if args.quick else ["--reps-full", "2"])),
         "sim": run("bench_sim.py", "--episodes", "5" if args.quick else "50", "--compare-episodes", "0" if args.quick else "3"),
         "record": run("bench_record.py", "--episodes", "2" if args.quick else "4"),
@@ -83,7 +80,7 @@ def main() -> None:
         "train": run("bench_train.py", "--steps", "3" if args.quick else "20", "--threads", "1"),
         "serve": run("bench_serve.py", "--requests", "5" if args.quick else "20"),
     }
-    (RESULTS / "all.json").write_text(json.dumps(results, indent=2) + "\n")
+    write_result(RESULTS / "all.json", results, quiet=True)
     print("\n==== headline figures, this machine, one run ====")
     for label, value in headline(results):
         print(f"  {label:<58} {value}")
