@@ -360,6 +360,50 @@ class BottleToBoxEnv(gym.Env):
         self._gripper_closed = gripper_closed
         mujoco.mj_forward(self.model, self.data)
 
+    # ----- exact save / restore (`qgf probe`) ---------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """A picklable snapshot of the episode in progress, for `set_state` on this env or another one
+        built with the same SimConfig.
+
+        "physics" is mj_getState with mjSTATE_INTEGRATION (time, qpos, qvel, act, warm start, ctrl,
+        applied forces, mocap, ...): everything the future of the episode depends on. "data" is a full
+        copy of MjData besides it, because after mj_step the derived quantities (body poses, contacts)
+        still describe the last substep's start; restoring them too makes the restored observation
+        render bit-for-bit as the original one. "scene" is the episode's drawn scene (it changed model
+        values: bottle size, box position, light), the rest is this env's episode bookkeeping.
+        """
+        import copy
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self.model, spec), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, physics, spec)
+        return {
+            "physics": physics,
+            "data": copy.copy(self.data),
+            "scene": copy.deepcopy(self.scene),
+            "steps": self._steps,
+            "knocked_over_steps": self._knocked_over_steps,
+            "gripper_closed": self._gripper_closed,
+            "outcome": self._outcome,
+            "failure_reason": self._failure_reason,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from a `get_state` snapshot: stepping from here repeats the original episode exactly."""
+        import copy
+
+        self.scene = copy.deepcopy(state["scene"])
+        self._apply_scene(self.scene)
+        mujoco.mj_setState(self.model, self.data, np.asarray(state["physics"], dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        if state.get("data") is not None:
+            mujoco.mj_copyData(self.data, self.model, state["data"])  # derived quantities as the original left them
+        else:
+            mujoco.mj_forward(self.model, self.data)
+        self._steps = int(state["steps"])
+        self._knocked_over_steps = int(state["knocked_over_steps"])
+        self._gripper_closed = bool(state["gripper_closed"])
+        self._outcome, self._failure_reason = state["outcome"], state["failure_reason"]
+
     def __del__(self):  # renderers hold GL contexts; free them even when close() was forgotten
         try:
             self.close()
