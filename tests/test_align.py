@@ -315,3 +315,23 @@ def test_store_has_ordinary_permissions_and_old_temp_files_are_cleaned(raw, tmp_
     assert os.stat(out).st_mode & 0o777 == 0o666 & ~umask  # like any file this process creates, not mkstemp's 0600
     assert summary.removed_temps == [killed] and not killed.exists()
     assert fresh.exists() and other.exists()  # too young to be a leftover; another target's file
+
+
+def test_store_open_for_writing_elsewhere_is_not_replaced(raw, store, tmp_path):
+    from qgf_core.chunks.align import align
+
+    out = tmp_path / "busy.h5"
+    shutil.copy(store.out, out)
+    inode = out.stat().st_ino
+    holder = subprocess.Popen(  # e.g. a `qgf extract` still writing tokens into it
+        [sys.executable, "-c", f"import h5py, sys, time; f = h5py.File({str(out)!r}, 'r+'); print('open', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(QGFError, match="open in another process"):
+            align([raw], out, seed=3)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert out.stat().st_ino == inode and [p.name for p in tmp_path.iterdir()] == ["busy.h5"]  # not replaced, no temp left
