@@ -229,3 +229,112 @@ def test_cli_json_and_one_line_error(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "qgf_cli.main", "report", "--data-dir", str(tmp_path), "--episodes", "9-3"],
                          capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "runs backwards" in bad.stderr
+
+
+# --- McNemar's paired test -----------------------------------------------------------------------
+
+
+def make_seeded(root: Path, name: str, condition: str, outcomes: list[str], first_seed: int) -> Path:
+    """Like make_dataset, with the simulator's per-episode seeds first_seed + i (as `qgf record --seed` stores them)."""
+    d = root / "raw" / name
+    d.mkdir(parents=True)
+    eps = [EpisodeRecord(episode_index=i, seed=first_seed + i, duration_s=10.0, steps=150) for i in range(len(outcomes))]
+    write_session(d, Session(condition=condition, policy={"name": "p", "path": "p", "fingerprint": "0" * 16}, seed=first_seed, episodes=eps))
+    write_labels(d, {i: Label(o, "simulator", "2026-01-01T00:00:00+00:00") for i, o in enumerate(outcomes)})
+    return d
+
+
+def hand_mcnemar_greater(better: int, worse: int) -> float:
+    n = better + worse
+    return sum(math.comb(n, k) for k in range(better, n + 1)) / 2**n
+
+
+def test_mcnemar_on_episodes_paired_by_seed(tmp_path):
+    # 40 seeds: 20 both succeed, 9 only guided succeeds, 2 only the baseline, 9 both fail (baseline's failures: 4 timeouts)
+    base = ["success"] * 20 + ["failure"] * 9 + ["success"] * 2 + ["timeout"] * 4 + ["failure"] * 5
+    guided = ["success"] * 20 + ["success"] * 9 + ["failure"] * 2 + ["failure"] * 4 + ["timeout"] * 1 + ["failure"] * 4
+    # the guided condition's episodes live in two datasets, recorded in another order: pairing goes by seed, not by index
+    make_seeded(tmp_path, "frozen", "baseline", base, 100000)
+    make_seeded(tmp_path, "guided-b", "qgf-beta2", guided[20:], 100020)
+    make_seeded(tmp_path, "guided-a", "qgf-beta2", guided[:20], 100000)
+    make_seeded(tmp_path, "other-scenes", "best-of-4", ["success"] * 5, 500000)  # no seed in common: no pairs
+    report = collect_report(data_dir=tmp_path)
+    comp = {c.condition: c for c in report.comparisons}
+    q = comp["qgf-beta2"]
+    assert (q.pairs, q.pairs_better, q.pairs_worse) == (40, 9, 2)
+    assert q.mcnemar_p_one_sided == pytest.approx(hand_mcnemar_greater(9, 2), rel=1e-12) == pytest.approx(67 / 2048)
+    assert q.mcnemar_p_one_sided == pytest.approx(binomtest(9, 11, 0.5, alternative="greater").pvalue, rel=1e-12)
+    assert q.mcnemar_p_two_sided == pytest.approx(2 * 67 / 2048, rel=1e-12)
+    assert q.mcnemar_p_one_sided < q.p_one_sided  # pairing removes the scene-to-scene variance Fisher's test carries
+    assert (q.pairs_timeouts, q.pairs_baseline_timeouts) == (1, 4)
+    assert comp["best-of-4"].pairs == 0 and math.isnan(comp["best-of-4"].mcnemar_p_one_sided)
+
+    payload = json.loads(render(report, "json"))
+    row = next(c for c in payload["conditions"] if c["condition"] == "qgf-beta2")
+    assert (row["paired_episodes"], row["paired_better"], row["paired_worse"]) == (40, 9, 2)
+    assert row["mcnemar_p_one_sided"] == pytest.approx(67 / 2048) and row["paired_timeouts"] == 1
+    assert payload["paired_test"] == "mcnemar-exact"
+    assert next(c for c in payload["conditions"] if c["condition"] == "best-of-4")["mcnemar_p_one_sided"] is None
+    cells = _table_rows(render(report, "table"))["qgf-beta2"]
+    assert cells[3] == "1/40" and cells[8] == f"{q.p_one_sided:.3g}"  # timeouts and Fisher stay where they were
+    assert cells[10:13] == ["40 (+9/-2)", f"{67 / 2048:.3g}", f"{2 * 67 / 2048:.3g}"]
+    md = render(report, "markdown")
+    assert "McNemar 1-sided" in md and "| 40 (+9/-2) |" in md and "Timeouts on the 40 paired seeds: 'qgf-beta2' 1, 'baseline' 4" in md
+    assert float(next(r for r in csv.DictReader(io.StringIO(render(report, "csv"))) if r["condition"] == "qgf-beta2")["mcnemar_p_two_sided"]) == row["mcnemar_p_two_sided"]
+    assert "McNemar" in render(report, "latex")
+
+
+def test_mcnemar_edge_cases_and_ambiguous_seeds(tmp_path):
+    from qgf_core.report.stats import mcnemar_comparison
+
+    assert mcnemar_comparison(0, 0, 12).p_two_sided == 1.0 and mcnemar_comparison(0, 0, 12).p_one_sided == 1.0
+    assert math.isnan(mcnemar_comparison(0, 0, 0).p_one_sided)
+    assert mcnemar_comparison(0, 5, 5).p_one_sided == pytest.approx(1.0)  # guided only ever worse: no evidence it is better
+    make_seeded(tmp_path, "frozen", "baseline", ["failure"] * 4, 0)
+    make_seeded(tmp_path, "g1", "qgf", ["success"] * 4, 0)
+    make_seeded(tmp_path, "g2", "qgf", ["failure"] * 2, 2)  # seeds 2 and 3 twice in "qgf": ambiguous, not paired
+    report = collect_report(data_dir=tmp_path)
+    (comp,) = report.comparisons
+    assert (comp.pairs, comp.pairs_better, comp.pairs_worse) == (2, 2, 0)
+    assert any("2 seed(s) occur more than once in 'qgf'" in n for n in report.notes)
+
+
+def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):
+    """Sessions written by the real recording loop (simulator, dataset, session, labels): their seeds pair them."""
+    from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
+    from qgf_core.rollouts.labels import set_label
+    from qgf_core.rollouts.recorder import SIM_ACTION_NAMES, SIM_CAMERAS, SIM_STATE_NAMES, RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.session import read_session
+    from qgf_core.rollouts.sources import ChunkOutput
+    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.scene import HOME_QPOS
+
+    class HoldStill:  # a ChunkSource: hold the home pose (no policy needed to exercise the recorder)
+        def start_episode(self, seed):
+            pass
+
+        def next_chunk(self, observation, task):
+            actions = np.tile(np.append(HOME_QPOS, 0.0).astype(np.float32), (50, 1))
+            return ChunkOutput(actions=actions, chunk=np.zeros((50, 8), np.float32))
+
+    import numpy as np
+
+    features = rollout_features({cam: (16, 16) for cam in SIM_CAMERAS}, list(SIM_STATE_NAMES), list(SIM_ACTION_NAMES))
+    roots = {}
+    for name, condition, seed in (("frozen", "baseline", 100), ("guided", "qgf-beta2", 100), ("elsewhere", "other", 900)):
+        root = tmp_path / "raw" / name
+        writer = RolloutWriter(root, features, robot_type="qgf_sim")
+        session = Session(condition=condition, policy={"name": "p", "fingerprint": "0" * 16}, seed=seed, timeout_s=0.4)
+        write_session(root, session)
+        embodiment = SimEmbodiment(BottleToBoxEnv(SimConfig(image_size=16, timeout_s=0.4)))
+        record_session(embodiment, HoldStill(), writer, session, RecordConfig(episodes=3, seed=seed, timeout_s=0.4))
+        embodiment.close()
+        roots[name] = root
+    assert [e.seed for e in read_session(roots["guided"]).episodes] == [100, 101, 102]
+    for i, outcome in enumerate(["success", "success", "failure"]):  # as an operator would relabel them with `qgf label`
+        set_label(roots["guided"], i, outcome, "operator")
+    report = collect_report(data_dir=tmp_path)
+    comp = {c.condition: c for c in report.comparisons}
+    assert (comp["qgf-beta2"].pairs, comp["qgf-beta2"].pairs_better, comp["qgf-beta2"].pairs_worse) == (3, 2, 0)
+    assert comp["qgf-beta2"].pairs_baseline_timeouts == 3 and comp["qgf-beta2"].mcnemar_p_one_sided == pytest.approx(0.25)
+    assert comp["other"].pairs == 0

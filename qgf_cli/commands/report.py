@@ -1,4 +1,4 @@
-"""`qgf report`: tally labelled evaluation episodes by condition (rates, Wilson intervals, Fisher tests)."""
+"""`qgf report`: tally labelled evaluation episodes by condition (rates, Wilson intervals, Fisher and McNemar tests)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,8 @@ def command(
     ] = None,
     data_dir: DataDirOpt = None,
 ) -> None:
-    """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, and Fisher's exact test against the baseline.
+    """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
+    baseline, and McNemar's exact test on episodes paired with the baseline's by seed (same scene and sampler noise).
 
     Unlabelled episodes are counted and named, never dropped; a condition with no episodes still gets a row.
 

@@ -1,4 +1,4 @@
-"""Evaluation tallies: successes per condition, Wilson intervals, Fisher's exact test, tables and a plot.
+"""Evaluation tallies: successes per condition, Wilson intervals, Fisher's exact test, McNemar's paired test, tables and a plot.
 
     from qgf_core.report import collect_report, render
     report = collect_report(data_dir="data", baseline="baseline", episodes="118-157")

@@ -22,17 +22,20 @@ COLUMNS = [  # (row key, header); the notes under each table spell out what the 
     ("ci", "95% CI (Wilson)"),
     ("timeouts", "Timeouts"),
     ("failures", "Failures"),
-    ("duration", "Mean duration (s)"),
+    ("duration", "Mean dur. (s)"),
     ("unlabelled", "Unlabelled"),
-    ("difference", "Diff. vs baseline"),
+    ("difference", "Diff."),
     ("p_one", "p one-sided"),
     ("p_two", "p two-sided"),
+    ("pairs", "Pairs +/-"),
+    ("mc_one", "McNemar 1-sided"),
+    ("mc_two", "McNemar 2-sided"),
 ]
 
 
 def _num(x: float) -> float | None:
-    """JSON has no NaN: undefined numbers (no episodes) become null."""
-    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+    """JSON has no NaN or inf: undefined numbers (no episodes) and an infinite odds ratio become null."""
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
 def _pct(x: float) -> str:
@@ -90,6 +93,13 @@ def report_rows(report: Report) -> list[dict]:
             "odds_ratio": _num(comp.odds_ratio) if comp else None,
             "p_one_sided": _num(p_one),
             "p_two_sided": _num(p_two),
+            "paired_episodes": comp.pairs if comp else None,
+            "paired_better": comp.pairs_better if comp else None,
+            "paired_worse": comp.pairs_worse if comp else None,
+            "paired_timeouts": comp.pairs_timeouts if comp else None,
+            "paired_baseline_timeouts": comp.pairs_baseline_timeouts if comp else None,
+            "mcnemar_p_one_sided": _num(comp.mcnemar_p_one_sided) if comp else None,
+            "mcnemar_p_two_sided": _num(comp.mcnemar_p_two_sided) if comp else None,
         }
         text = {
             "condition": t.condition + (" (ref)" if is_baseline else ""),
@@ -102,6 +112,9 @@ def report_rows(report: Report) -> list[dict]:
             "difference": "" if is_baseline else ("n/a" if math.isnan(diff) else f"{100 * diff:+.1f} pp"),
             "p_one": "" if is_baseline else _p(p_one),
             "p_two": "" if is_baseline else _p(p_two),
+            "pairs": "" if is_baseline or comp is None else f"{comp.pairs} (+{comp.pairs_better}/-{comp.pairs_worse})",
+            "mc_one": "" if is_baseline or comp is None else _p(comp.mcnemar_p_one_sided),
+            "mc_two": "" if is_baseline or comp is None else _p(comp.mcnemar_p_two_sided),
         }
         rows.append({**raw, "text": text})
     return rows
@@ -112,7 +125,12 @@ def report_notes(report: Report) -> list[str]:
     notes = [
         f"Fisher's exact test against {report.baseline!r}: two-sided, and one-sided with H1: {report.one_sided_alternative}. "
         "Success (rate) = successes/labelled episodes; timeouts are a subset of failures; mean duration over labelled episodes.",
+        f"McNemar's exact test on episodes paired by seed with {report.baseline!r} (binomial test on the discordant pairs): "
+        f"Pairs +/- = paired seeds (+ where only the condition succeeded, - where only the baseline did); one-sided H1: {report.paired_alternative}.",
     ]
+    for c in report.comparisons:
+        if c.pairs:
+            notes.append(f"Timeouts on the {c.pairs} paired seeds: {c.condition!r} {c.pairs_timeouts}, {report.baseline!r} {c.pairs_baseline_timeouts}.")
     if report.episode_filter:
         notes.append(f"Episodes restricted to {report.episode_filter} (each dataset's own indices); {report.excluded_by_filter} outside it not counted.")
     for t in report.conditions:
@@ -130,6 +148,8 @@ def to_json(report: Report) -> str:
         "version": 1,
         "baseline": report.baseline,
         "one_sided_alternative": report.one_sided_alternative,
+        "paired_test": "mcnemar-exact",
+        "paired_alternative": report.paired_alternative,
         "confidence": 0.95,
         "interval_method": "wilson",
         "episode_filter": report.episode_filter,
@@ -146,7 +166,9 @@ def to_json(report: Report) -> str:
 def to_csv(report: Report) -> str:
     rows = report_rows(report)
     fields = ["condition", "episodes", "successes", "success_rate", "ci_low", "ci_high", "timeouts", "failures",
-              "mean_duration_s", "unlabelled", "difference", "p_one_sided", "p_two_sided", "datasets", "unlabelled_episodes"]
+              "mean_duration_s", "unlabelled", "difference", "p_one_sided", "p_two_sided", "paired_episodes", "paired_better",
+              "paired_worse", "paired_timeouts", "paired_baseline_timeouts", "mcnemar_p_one_sided", "mcnemar_p_two_sided",
+              "datasets", "unlabelled_episodes"]
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
@@ -177,7 +199,8 @@ def to_latex(report: Report) -> str:
     lines = [
         r"\begin{table}[t]",
         r"\caption{Successes/episodes (success rate) per condition, 95\% Wilson intervals; Fisher's exact test against "
-        + _tex(report.baseline) + r" (one-sided: " + _tex(report.one_sided_alternative) + r"). Timeouts are a subset of failures.}",
+        + _tex(report.baseline) + r" (one-sided: " + _tex(report.one_sided_alternative) + r"); McNemar's exact test on episodes "
+        r"paired by seed (one-sided: " + _tex(report.paired_alternative) + r"). Timeouts are a subset of failures.}",
         r"\centering",
         r"\begin{tabular}{l" + "c" * (len(COLUMNS) - 1) + "}",
         r"\toprule",
@@ -196,9 +219,12 @@ def table_renderables(report: Report) -> list:
     from rich.text import Text
 
     table = Table(title="Evaluation episodes by condition", title_justify="left")
+    rows = report_rows(report)
+    widest = max((len(r["text"]["condition"]) for r in rows), default=9)
     for key, header in COLUMNS:
-        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key != "condition")
-    for r in report_rows(report):
+        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key != "condition",
+                         min_width=min(widest, 32) if key == "condition" else None)
+    for r in rows:
         table.add_row(*(r["text"][k] for k, _ in COLUMNS), style="bold" if r["is_baseline"] else None)
     return [table, *(Text(n, style="yellow" if n.startswith(("Unlabelled", "No ", "Condition")) else "dim") for n in report_notes(report))]
 

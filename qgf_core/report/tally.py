@@ -11,6 +11,11 @@ window such as `118-157` or `0-9,12` applies to every dataset, so when several d
 condition each contributes its own episodes in that window. A window for one dataset is written
 `NAME:77-116`; several are separated by `;` or spaces (`base:77-116;guided:0-39`), and a plain window
 given beside them applies to the datasets not named.
+
+Pairing (McNemar's test): simulator episodes carry their seed in `qgf_session.json`, and the same
+seed gives the same scene and sampler noise in every condition. A condition's episode is paired
+with the baseline's episode of the same seed (and the same distractor setting); a seed that occurs
+more than once within one condition is ambiguous and left out of the pairing (and said so).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from pathlib import Path
 
 from qgf_core.errors import QGFError
 from qgf_core.paths import raw_dir
-from qgf_core.report.stats import ONE_SIDED_ALTERNATIVE, fisher_comparison, wilson_interval
+from qgf_core.report.stats import ONE_SIDED_ALTERNATIVE, PAIRED_ALTERNATIVE, fisher_comparison, mcnemar_comparison, wilson_interval
 from qgf_core.rollouts.labels import read_labels
 from qgf_core.rollouts.session import SESSION_FILE, read_session
 
@@ -46,6 +51,7 @@ class ConditionTally:
     timeouts: int = 0  # episodes labelled timeout (a subset of failures)
     unlabelled: list[EpisodeRef] = field(default_factory=list)  # in the window but without a label
     durations: list[float] = field(default_factory=list)  # duration_s of counted episodes that have one
+    seeded: list[tuple[tuple[int, bool], str]] = field(default_factory=list)  # ((seed, distractor), outcome) of counted episodes with a seed
 
     @property
     def failures(self) -> int:
@@ -73,6 +79,13 @@ class Comparison:
     odds_ratio: float  # sample odds ratio of the 2x2 table
     p_two_sided: float  # Fisher's exact test, two-sided
     p_one_sided: float  # Fisher's exact test, H1: condition rate > baseline rate
+    pairs: int = 0  # episodes paired with the baseline by seed
+    pairs_better: int = 0  # paired seeds where only this condition succeeded
+    pairs_worse: int = 0  # paired seeds where only the baseline succeeded
+    mcnemar_p_two_sided: float = math.nan  # McNemar's exact test on the discordant pairs, two-sided
+    mcnemar_p_one_sided: float = math.nan  # McNemar's exact test, H1: this condition is better
+    pairs_timeouts: int = 0  # timeouts of this condition among the paired episodes
+    pairs_baseline_timeouts: int = 0  # the baseline's timeouts on the same seeds
 
 
 @dataclass
@@ -86,6 +99,7 @@ class Report:
     skipped: list[str] = field(default_factory=list)  # "dir: reason" for directories not read
     notes: list[str] = field(default_factory=list)  # anything the reader must know (missing baseline, ...)
     one_sided_alternative: str = ONE_SIDED_ALTERNATIVE
+    paired_alternative: str = PAIRED_ALTERNATIVE
 
     @property
     def unlabelled(self) -> list[EpisodeRef]:
@@ -164,6 +178,17 @@ def _resolve_datasets(names: list[str] | None, data_dir: str | os.PathLike | Non
     return paths, skipped
 
 
+def _by_seed(tally: ConditionTally) -> tuple[dict[tuple[int, bool], str], int]:
+    """{(seed, distractor): outcome} of a condition's seeded episodes, and how many keys were ambiguous (dropped)."""
+    seen: dict[tuple[int, bool], str] = {}
+    dupes: set[tuple[int, bool]] = set()
+    for key, outcome in tally.seeded:
+        if key in seen:
+            dupes.add(key)
+        seen[key] = outcome
+    return {k: v for k, v in seen.items() if k not in dupes}, len(dupes)
+
+
 def collect_report(
     datasets: list[str] | None = None,
     *,
@@ -187,6 +212,7 @@ def collect_report(
         tally = tallies.setdefault(session.condition, ConditionTally(session.condition))
         tally.datasets.append(path.name)
         durations = {e.episode_index: e.duration_s for e in session.episodes}
+        seeds = {e.episode_index: e.seed for e in session.episodes}
         window = windows.get(path.name, default_window)
         for index in sorted(set(durations) | set(labels)):
             if window is not None and index not in window:
@@ -201,6 +227,8 @@ def collect_report(
             tally.timeouts += label.outcome == "timeout"
             if durations.get(index) is not None:
                 tally.durations.append(float(durations[index]))
+            if seeds.get(index) is not None:
+                tally.seeded.append(((int(seeds[index]), bool(session.distractor)), label.outcome))
 
     notes = []
     if baseline not in tallies:
@@ -218,9 +246,25 @@ def collect_report(
     ordered = [tallies[baseline], *(tallies[k] for k in sorted(tallies) if k != baseline)]
     ref = tallies[baseline]
     comparisons = []
+    ref_outcomes, ref_dupes = _by_seed(ref)
+    if ref_dupes:
+        notes.append(f"{ref_dupes} seed(s) occur more than once in {baseline!r}; their episodes are not paired.")
     for t in ordered[1:]:
         f = fisher_comparison(t.successes, t.episodes, ref.successes, ref.episodes)
-        comparisons.append(Comparison(t.condition, baseline, f.difference, f.odds_ratio, f.p_two_sided, f.p_one_sided))
+        outcomes, dupes = _by_seed(t)
+        if dupes:
+            notes.append(f"{dupes} seed(s) occur more than once in {t.condition!r}; their episodes are not paired.")
+        shared = sorted(set(outcomes) & set(ref_outcomes))
+        better = sum(outcomes[k] == "success" and ref_outcomes[k] != "success" for k in shared)
+        worse = sum(outcomes[k] != "success" and ref_outcomes[k] == "success" for k in shared)
+        m = mcnemar_comparison(better, worse, len(shared))
+        comparisons.append(Comparison(
+            t.condition, baseline, f.difference, f.odds_ratio, f.p_two_sided, f.p_one_sided,
+            pairs=m.pairs, pairs_better=m.better, pairs_worse=m.worse,
+            mcnemar_p_two_sided=m.p_two_sided, mcnemar_p_one_sided=m.p_one_sided,
+            pairs_timeouts=sum(outcomes[k] == "timeout" for k in shared),
+            pairs_baseline_timeouts=sum(ref_outcomes[k] == "timeout" for k in shared),
+        ))
     return Report(
         baseline=baseline,
         conditions=ordered,
