@@ -73,7 +73,7 @@ def remove_stale_temps(path: str | os.PathLike, in_use: Callable[[Path], bool] |
     removed = []
     now = time.time()
     for tmp in path.parent.glob(f".{path.name}.*.tmp") if path.parent.is_dir() else []:
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):  # gone meanwhile, or not ours to delete: leave it
             if now - tmp.stat().st_mtime < older_than_s or (in_use is not None and in_use(tmp)):
                 continue
             tmp.unlink()

@@ -5,7 +5,9 @@ Read top to bottom:
      missing label or a foreign policy is reported before any image is decoded;
   2. for each episode, read only the frames where a chunk was produced, normalize state and chunk
      with the *policy's* statistics, apply the paper's reward rule, and append to the store;
-  3. rename the finished file into place and summarize it as the paper's Table I.
+  3. copy over the visual tokens of unchanged frames from the store being replaced (so a re-run
+     never silently drops `qgf extract`'s work), publish the finished file atomically and summarize
+     it as the paper's Table I.
 
 Reward rule (paper, docs/architecture.md): a chunk produced at frame f covers f..f+chunk_size-1; if
 the episode's last frame lies inside, it is terminal with reward 1 iff the episode succeeded; else
