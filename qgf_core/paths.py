@@ -45,14 +45,26 @@ def serve_dir(root: str | os.PathLike | None = None) -> Path:
 
 
 def newest_critic(root: str | os.PathLike | None = None) -> Path:
-    """The most recently written critic under data/critics/ (by its config.json mtime)."""
+    """The most recently written *finished* critic under data/critics/ (by its config.json mtime).
+
+    A critic whose training is still running (or was killed) has `"finished": false` in its
+    config.json and is never picked; critics written before that flag existed count as finished.
+    """
+    import json
+
+    def finished(config: Path) -> bool:
+        try:
+            return json.loads(config.read_text()).get("finished", True) is not False
+        except (OSError, ValueError):
+            return False
+
     base = critics_dir(root)
     found = sorted(
-        (p for p in base.glob("*/config.json") if (p.parent / "model.safetensors").exists()),
+        (p for p in base.glob("*/config.json") if (p.parent / "model.safetensors").exists() and finished(p)),
         key=lambda p: p.stat().st_mtime,
     )
     if not found:
-        raise QGFError(f"No critic found under {base}/; train one with `qgf train` or pass --critic PATH.")
+        raise QGFError(f"No finished critic found under {base}/; train one with `qgf train` (or finish one with `qgf train --resume --name NAME`) or pass --critic PATH.")
     return found[-1].parent
 
 

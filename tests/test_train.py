@@ -173,10 +173,10 @@ def test_cli_trains_and_refuses_a_store_without_tokens(store, tmp_path):
 
     from qgf_cli.main import app
 
-    base = ["train", "--data-dir", str(tmp_path), "--device", "cpu", "--dim-model", "16", "--layers", "1", "--heads", "2"]
-    result = CliRunner().invoke(app, [*base, str(store), "--epochs", "1", "--name", "cli", "--members", "2"])
+    base = ["train", "--data-dir", str(tmp_path), "--device", "cpu", "--preset", "paper", "--dim-model", "16", "--layers", "1", "--heads", "2"]
+    result = CliRunner().invoke(app, [*base, str(store), "--epochs", "1", "--name", "cli", "--members", "2", "--no-quality"])
     assert result.exit_code == 0, result.output
-    assert "epoch 1 selected" in " ".join(result.output.split())
+    assert "epoch 1 kept" in " ".join(result.output.split())
     assert json.loads((tmp_path / "critics" / "cli" / "config.json").read_text())["members"] == 2
 
     bare = make_chunk_store(tmp_path / "bare.h5", with_tokens=False)
@@ -215,3 +215,100 @@ def test_trains_on_a_store_made_by_align_and_extract(tmp_path):
     assert tuple(critic.qgf_config["token_shape"]) == tuple(policy.token_shape)
     batch = ChunkDataset(store, VAL).__getitems__([0, 1])
     assert critic(batch["state"], batch["tokens"], batch["actions"]).shape == (2,)
+
+
+# --- convergence: neutral start, step budget, selection, Monte-Carlo target, finished flag ------------
+
+MLP = CriticConfig(arch="mlp", dim_model=32, n_layers=2, token_proj_dim=4, zero_init_head=True)
+
+
+def test_zero_init_head_starts_every_q_at_exactly_zero(store):
+    from qgf_core.critic.modeling_critic import build_critic, build_value
+
+    batch = ChunkDataset(store, TRAIN).__getitems__(list(range(6)))
+    for config in (MLP, CriticConfig(dim_model=16, n_layers=1, n_heads=2, dim_feedforward=32, zero_init_head=True)):
+        torch.manual_seed(3)
+        q = build_critic(config, 8, (8, 16), 8, 50).eval()
+        v = build_value(config, 8, (8, 16)).eval()
+        assert torch.equal(q(batch["state"], batch["tokens"], batch["actions"]), torch.zeros(6))
+        assert torch.equal(v(batch["state"], batch["tokens"]), torch.zeros(6))
+    torch.manual_seed(3)
+    offset = build_critic(TINY, 8, (8, 16), 8, 50).eval()(batch["state"], batch["tokens"], batch["actions"])
+    assert offset.abs().min() > 0  # the random head: every input starts away from zero
+
+
+def test_monte_carlo_returns_follow_each_chain_back_from_its_end():
+    from qgf_core.critic.iql import monte_carlo_returns
+
+    # two episodes: frames 0 -> 50 -> 100 (success at the end) and 200 -> 250 (failure)
+    frame = np.array([0, 50, 100, 200, 250])
+    next_frame = np.array([50, 100, 100, 250, 250])
+    reward = np.array([0, 0, 1, 0, 0], dtype=np.float32)
+    terminal = np.array([0, 0, 1, 0, 1])
+    g = monte_carlo_returns(frame, next_frame, reward, terminal, 0.9)
+    np.testing.assert_allclose(g, [0.81, 0.9, 1.0, 0.0, 0.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="not a later chunk"):
+        monte_carlo_returns(frame[:2], next_frame[:2], reward[:2], terminal[:2], 0.9)
+
+
+def test_step_budget_validates_every_n_steps_and_keeps_the_lowest_return_loss(store, tmp_path):
+    iql = IQLConfig(steps=7, eval_every=3, batch_size=4, select_by="return", target="iql")
+    result = train_critic(store, tmp_path / "critics" / "s", tmp_path / "runs" / "s", MLP, iql, device="cpu", show_progress=False)
+    assert [row["step"] for row in result.curves] == [3, 6, 7]
+    losses = [row["val_return_loss"] for row in result.curves]
+    assert result.selected_epoch == 1 + int(np.argmin(losses)) and result.val_td_loss == pytest.approx(min(losses))
+    config = json.loads((tmp_path / "critics" / "s" / "config.json").read_text())
+    assert config["finished"] is True and config["selected_step"] == result.curves[result.selected_epoch - 1]["step"]
+
+
+def test_monte_carlo_target_regresses_q_on_the_return_without_a_value_model(store, tmp_path):
+    iql = IQLConfig(steps=4, eval_every=2, batch_size=4, target="mc", select_by="return", lr=1e-2)
+    result = train_critic(store, tmp_path / "critics" / "mc", tmp_path / "runs" / "mc", MLP, iql, device="cpu", show_progress=False)
+    assert all(np.isnan(row["train_v_loss"]) and np.isnan(row["val_td_loss"]) for row in result.curves)
+    assert all(np.isfinite(row["val_return_loss"]) for row in result.curves)
+    state = load_run_state(tmp_path / "runs" / "mc")
+    assert not state["members"][0]["v_opt"]["state"]  # AdamW keeps no moments: the value model never stepped
+
+
+def test_latest_skips_unfinished_critics_and_an_early_kill_is_resumable(store, tmp_path):
+    from qgf_core.paths import newest_critic
+
+    _train(store, tmp_path, name="done", epochs=1)
+    # A run killed after its first checkpoint but before finishing: config.json says finished false.
+    _train(store, tmp_path, name="killed", epochs=1)
+    config_path = tmp_path / "critics" / "killed" / "config.json"
+    config = json.loads(config_path.read_text())
+    config["finished"] = False
+    config_path.write_text(json.dumps(config))
+    assert newest_critic(tmp_path).name == "done"
+    # A run killed before its first checkpoint: a critic directory but no run state; --resume starts it over.
+    (tmp_path / "critics" / "early").mkdir(parents=True)
+    result = _train(store, tmp_path, name="early", epochs=1, resume=True)
+    assert result.selected_epoch == 1 and newest_critic(tmp_path).name == "early"
+
+
+def test_quality_figures_on_the_validation_episodes(store, tmp_path):
+    from qgf_core.critic.quality import critic_quality, write_quality
+
+    _train(store, tmp_path, name="q", epochs=1)
+    figures = critic_quality(tmp_path / "critics" / "q", store)
+    assert figures["val_chunks"] == len(ChunkDataset(store, VAL))
+    for key in ("auroc", "auroc_all", "q_terminal_failure", "q_reward", "q_mean", "return_mean"):
+        assert key in figures
+    assert 0.0 <= figures["auroc_all"] <= 1.0
+    write_quality(tmp_path / "critics" / "q", figures)
+    saved = json.loads((tmp_path / "critics" / "q" / "config.json").read_text())["quality"]
+    assert saved["val_chunks"] == figures["val_chunks"] and (tmp_path / "critics" / "q" / "quality.png").stat().st_size > 0
+
+
+def test_auroc_matches_its_definition():
+    from qgf_core.critic.quality import auroc, matched_phase_auroc
+
+    scores = np.array([0.9, 0.8, 0.3, 0.1, 0.5, 0.5])
+    positive = np.array([True, True, False, False, True, False])
+    pairs = [(p, n) for p in scores[positive] for n in scores[~positive]]
+    expected = np.mean([1.0 if p > n else 0.5 if p == n else 0.0 for p, n in pairs])
+    assert auroc(scores, positive) == pytest.approx(expected)
+    # within phases: phase 0 perfectly ranked, phase 1 inverted -> weighted 0.5
+    value, counted = matched_phase_auroc(np.array([1.0, 0.0, 0.0, 1.0]), np.array([True, False, True, False]), np.array([0, 0, 1, 1]))
+    assert value == pytest.approx(0.5) and counted == 4

@@ -1,4 +1,4 @@
-"""`qgf train`: fit the IQL critic on the chunk store and deploy the best epoch to data/critics/<name>/."""
+"""`qgf train`: fit the chunk critic on the chunk store and deploy the best checkpoint to data/critics/<name>/."""
 
 from __future__ import annotations
 
@@ -9,7 +9,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from qgf_cli.options import DataDirOpt, DeviceOpt, SeedOpt
+from qgf_cli.options import DataDirOpt, DeviceOpt
+
+# Every tunable defaults to None = "the preset's value": the defaults live in the configuration
+# dataclasses (qgf_core/critic/configuration_critic.py), never here.
+_FROM_PRESET = "(default: the preset's)"
 
 
 def command(
@@ -17,66 +21,81 @@ def command(
         Optional[Path],
         typer.Argument(help="Chunk store from `qgf align` + `qgf extract` (default: <data-dir>/chunks.h5).", show_default=False),
     ] = None,
-    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Passes over the training split; the epoch with the lowest validation TD loss is deployed.")] = 20,
+    preset: Annotated[str, typer.Option("--preset", help="Named configuration: sim (default; chosen by measurement on the simulator) or paper (the paper's exactly).")] = "sim",
     name: Annotated[
         Optional[str],
         typer.Option("--name", help="Critic name: writes <data-dir>/critics/NAME/ (default: critic-YYYYmmdd-HHMMSS).", show_default=False),
     ] = None,
-    members: Annotated[int, typer.Option("--members", min=1, help="K independently seeded critics, deployed as one K-headed critic.")] = 1,
+    steps: Annotated[Optional[int], typer.Option("--steps", min=1, help=f"Training budget in optimizer steps per member (overrides --epochs) {_FROM_PRESET}.", show_default=False)] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help=f"Passes over the training split, when no step budget is set {_FROM_PRESET}.", show_default=False)] = None,
+    eval_every: Annotated[Optional[int], typer.Option("--eval-every", min=1, help="With --steps: validate (and maybe keep) every N steps (default: steps / 20).", show_default=False)] = None,
+    target: Annotated[Optional[str], typer.Option("--target", help=f"Q's regression target: iql (bootstrapped, the paper) or mc (the episode's Monte-Carlo return) {_FROM_PRESET}.", show_default=False)] = None,
+    select_by: Annotated[Optional[str], typer.Option("--select-by", help=f"Keep the checkpoint with the lowest validation td loss (paper) or return loss (cannot keep an offset critic) {_FROM_PRESET}.", show_default=False)] = None,
+    members: Annotated[Optional[int], typer.Option("--members", min=1, help="K independently seeded critics, deployed as one K-headed critic.", show_default=False)] = None,
     device: DeviceOpt = "auto",
-    seed: SeedOpt = 0,
-    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Chunk transitions per step (per process under accelerate).")] = 16,
-    lr: Annotated[float, typer.Option("--lr", help="AdamW learning rate for the critic and the value model.")] = 3e-4,
-    weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 0.01,
-    expectile: Annotated[float, typer.Option("--expectile", min=0.0, max=1.0, help="Expectile of the value loss: weight on delta > 0 (1 - it on delta <= 0).")] = 0.7,
-    discount: Annotated[float, typer.Option("--discount", min=0.0, max=1.0, help="Discount per chunk transition in y = r + discount (1 - d) V(s', z').")] = 0.99,
-    polyak: Annotated[float, typer.Option("--polyak", min=0.0, max=1.0, help="Target-critic Polyak coefficient per step.")] = 0.005,
-    grad_clip: Annotated[float, typer.Option("--grad-clip", min=0.0, help="Maximum gradient norm for the critic and the value model.")] = 10.0,
-    dim_model: Annotated[int, typer.Option("--dim-model", min=8, help="Transformer width of the critic and the value model.")] = 256,
-    layers: Annotated[int, typer.Option("--layers", min=1, help="Transformer encoder layers.")] = 3,
-    heads: Annotated[int, typer.Option("--heads", min=1, help="Attention heads (must divide --dim-model).")] = 4,
-    dropout: Annotated[float, typer.Option("--dropout", min=0.0, max=1.0, help="Dropout while training (always off in the deployed critic).")] = 0.1,
-    num_workers: Annotated[int, typer.Option("--num-workers", min=0, help="DataLoader worker processes reading the chunk store.")] = 0,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue run NAME from its last finished epoch (its saved settings are kept; --epochs may be raised).")] = False,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed; the same seed gives the same critic.", show_default=False)] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help=f"Chunk transitions per step (per process under accelerate) {_FROM_PRESET}.", show_default=False)] = None,
+    lr: Annotated[Optional[float], typer.Option("--lr", help="AdamW learning rate for the critic and the value model.", show_default=False)] = None,
+    weight_decay: Annotated[Optional[float], typer.Option("--weight-decay", help="AdamW weight decay.", show_default=False)] = None,
+    expectile: Annotated[Optional[float], typer.Option("--expectile", min=0.0, max=1.0, help="Expectile of the value loss: weight on delta > 0 (1 - it on delta <= 0).", show_default=False)] = None,
+    discount: Annotated[Optional[float], typer.Option("--discount", min=0.0, max=1.0, help="Discount per chunk transition.", show_default=False)] = None,
+    polyak: Annotated[Optional[float], typer.Option("--polyak", min=0.0, max=1.0, help="Target-critic Polyak coefficient per step.", show_default=False)] = None,
+    grad_clip: Annotated[Optional[float], typer.Option("--grad-clip", min=0.0, help="Maximum gradient norm for the critic and the value model.", show_default=False)] = None,
+    arch: Annotated[Optional[str], typer.Option("--arch", help=f"Critic architecture: transformer (the paper's) or mlp {_FROM_PRESET}.", show_default=False)] = None,
+    dim_model: Annotated[Optional[int], typer.Option("--dim-model", min=8, help=f"Width of the critic and the value model {_FROM_PRESET}.", show_default=False)] = None,
+    layers: Annotated[Optional[int], typer.Option("--layers", min=1, help=f"Transformer encoder layers / MLP hidden layers {_FROM_PRESET}.", show_default=False)] = None,
+    heads: Annotated[Optional[int], typer.Option("--heads", min=1, help="Attention heads (must divide --dim-model).", show_default=False)] = None,
+    dropout: Annotated[Optional[float], typer.Option("--dropout", min=0.0, max=1.0, help="Dropout while training (always off in the deployed critic).", show_default=False)] = None,
+    zero_init_head: Annotated[Optional[bool], typer.Option("--zero-init-head/--random-init-head", help=f"Start Q at exactly 0 for every input (no inherited offset) {_FROM_PRESET}.", show_default=False)] = None,
+    num_workers: Annotated[Optional[int], typer.Option("--num-workers", min=0, help="DataLoader worker processes reading the chunk store.", show_default=False)] = None,
+    quality: Annotated[bool, typer.Option("--quality/--no-quality", help="After training, measure the critic on the validation episodes (AUROC, calibration, action spread) and save quality.json/png.")] = True,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue run NAME from its last checkpoint (its saved settings are kept; --epochs/--steps may be raised).")] = False,
     data_dir: DataDirOpt = None,
 ) -> None:
-    """Train the chunk critic Q(s, z, a) with IQL and keep the epoch with the lowest validation TD loss.
+    """Train the chunk critic Q(s, z, a) (IQL, or Monte-Carlo returns) and keep its best validation checkpoint.
 
-    Writes <data-dir>/critics/NAME/ (model.safetensors, config.json, curves.csv, curves.png; no value
-    model) and resumable state under <data-dir>/runs/NAME/. Several GPUs: `accelerate launch -m qgf_cli train ...`.
+    Writes <data-dir>/critics/NAME/ (model.safetensors, config.json, curves.csv/png, quality.json/png; no
+    value model) and resumable state under <data-dir>/runs/NAME/. `--critic latest` only picks a critic
+    once its training has finished. Several GPUs: `accelerate launch -m qgf_cli train ...`.
 
-    Example: qgf train --epochs 20 --name bottle --members 3
+    Example: qgf train --name bottle                      (the sim preset: MLP critic, 6000 steps)
+
+    Example: qgf train --preset paper --name paper-critic  (the paper's Transformer, 20 epochs, TD selection)
+
+    Example: qgf train --target mc --steps 3000 --members 3 --name mc3
     """
+    from dataclasses import replace
+
     from rich.console import Console
 
     from qgf_core import paths
-    from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
+    from qgf_core.critic.configuration_critic import preset as named_preset
     from qgf_core.errors import QGFError
 
     console = Console(stderr=True)
     if resume and name is None:
         raise QGFError("--resume needs --name NAME of the run to continue (see <data-dir>/runs/).")
-    if dim_model % heads:
-        raise QGFError(f"--heads {heads} does not divide --dim-model {dim_model}; pick a width that is a multiple of the heads.")
     if name is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         # Each process would pick its own timestamp.
         raise QGFError("Under `accelerate launch` / torchrun pass --name NAME so every process writes the same run.")
     name = name or datetime.now().strftime("critic-%Y%m%d-%H%M%S")
     chunk_file = chunks if chunks is not None else paths.chunks_path(data_dir)
-    critic_config = CriticConfig(dim_model=dim_model, n_layers=layers, n_heads=heads, dim_feedforward=4 * dim_model, dropout=dropout)
-    iql = IQLConfig(
-        expectile=expectile,
-        discount=discount,
-        polyak=polyak,
-        lr=lr,
-        weight_decay=weight_decay,
-        batch_size=batch_size,
-        grad_clip=grad_clip,
-        epochs=epochs,
-        members=members,
-        seed=seed,
-        num_workers=num_workers,
-    )
+    base_critic, base_train = named_preset(preset)
+
+    def given(**values):
+        return {k: v for k, v in values.items() if v is not None}
+
+    architecture = given(arch=arch, dim_model=dim_model, n_layers=layers, n_heads=heads, dropout=dropout, zero_init_head=zero_init_head)
+    if dim_model is not None and arch in (None, "transformer") and base_critic.arch == "transformer":
+        architecture["dim_feedforward"] = 4 * dim_model  # the paper's ratio, kept when the width changes
+    critic_config = replace(base_critic, **architecture)
+    iql = replace(base_train, **given(
+        expectile=expectile, discount=discount, polyak=polyak, lr=lr, weight_decay=weight_decay, batch_size=batch_size,
+        grad_clip=grad_clip, epochs=epochs, steps=steps, eval_every=eval_every, target=target, select_by=select_by,
+        members=members, seed=seed, num_workers=num_workers,
+    ))
+    if epochs is not None and steps is None:
+        iql = replace(iql, steps=None)  # --epochs alone means an epoch budget, even on a step-budget preset
 
     from qgf_core.critic.trainer import train_critic
 
@@ -92,8 +111,18 @@ def command(
     )
     from accelerate import PartialState
 
-    if PartialState().is_main_process:
+    if not PartialState().is_main_process:
+        return
+    console.print(
+        f"[green]Critic {result.critic_dir}[/green]: {'round' if iql.steps else 'epoch'} {result.selected_epoch} kept "
+        f"(selected by validation {iql.select_by} loss {result.val_td_loss:.5f}), {result.examples_per_s:.0f} training examples/s."
+    )
+    if quality:
+        from qgf_core.critic.quality import measure_and_save
+
+        figures = measure_and_save(result.critic_dir, device=device, console=console)
         console.print(
-            f"[green]Critic {result.critic_dir}[/green]: epoch {result.selected_epoch} selected, "
-            f"validation TD loss {result.val_td_loss:.5f}, {result.examples_per_s:.0f} training examples/s."
+            "Critic quality (validation episodes): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in figures.items() if isinstance(v, float))
+            + f"  -> {result.critic_dir / 'quality.json'}"
         )

@@ -141,14 +141,14 @@ def load_critic(directory: str | os.PathLike, policy=None, token_form: str | Non
     import torch
     from safetensors.torch import load_file
 
-    from qgf_core.critic.modeling_critic import ChunkCritic, CriticEnsemble
+    from qgf_core.critic.modeling_critic import CriticEnsemble, build_critic
 
     directory = Path(directory)
     config = read_critic_config(directory)
     check_compatible(config, directory, policy, token_form)
     arch = CriticConfig.from_dict(config["architecture"])
     members = [
-        ChunkCritic(arch, config["state_dim"], tuple(config["token_shape"]), config["action_dim"], config["chunk_size"])
+        build_critic(arch, config["state_dim"], tuple(config["token_shape"]), config["action_dim"], config["chunk_size"])
         for _ in range(int(config["members"]))
     ]
     ensemble = CriticEnsemble(members)

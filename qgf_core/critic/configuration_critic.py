@@ -1,25 +1,48 @@
 """Configurations of the critic Q(s, z, a), its value model V(s, z) and IQL training.
 
-Plain dataclasses (no torch), so `config.json` can be written and read without heavy imports. The
-defaults are the paper's values ("Visual Critic and IQL Training").
+Plain dataclasses (no torch), so `config.json` can be written and read without heavy imports.
+`PRESETS` holds named configurations: "paper" is the paper's ("Visual Critic and IQL Training")
+exactly; "sim" is the default, chosen by measurement on the built-in simulator (docs/results.md):
+
+| field        | paper              | sim (default)         | why it differs                                   |
+|--------------|--------------------|-----------------------|--------------------------------------------------|
+| architecture | Transformer 3x256  | MLP 2x256 on pooled z | ~30x more examples/s on a CPU; tiny 32x64 tokens   |
+| head init    | random (offset)    | zero (Q0 = 0)         | a random head starts every Q at a shared offset   |
+| budget       | 20 epochs          | 6000 optimizer steps  | an offset / reward signal needs steps, not epochs |
+| selection    | val TD loss        | val return loss       | TD loss is nearly blind to a shared offset        |
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from qgf_core.errors import QGFError
+
+ARCHITECTURES = ("transformer", "mlp")
+TARGETS = ("iql", "mc")
+SELECTIONS = ("td", "return")
+
 
 @dataclass
 class CriticConfig:
     """Architecture of the chunk critic Q(s, z, a) and of the value model V(s, z) (same family)."""
 
-    dim_model: int = 256  # Transformer width; state, visual and action tokens are projected to it
+    arch: str = "transformer"  # "transformer" (the paper's) or "mlp" (state + per-token projected z + flat chunk)
+    dim_model: int = 256  # Transformer width / MLP hidden width; state, visual and action inputs are projected to it
     n_layers: int = 3  # encoder layers
     n_heads: int = 4  # attention heads per layer
     dim_feedforward: int = 1024  # hidden width of each layer's MLP (4 x dim_model)
     dropout: float = 0.1  # dropout inside the encoder during training; off at deployment (eval())
     norm_first: bool = True  # pre-LayerNorm encoder layers (stable without warm-up)
     token_norm: bool = True  # LayerNorm on visual tokens before projection: connector outputs are unscaled
+    token_proj_dim: int = 16  # MLP only: each visual token is projected to this many features, then flattened
+    zero_init_head: bool = False  # start the output head at zero, so Q0 = 0 for every input (no inherited offset)
+
+    def __post_init__(self) -> None:
+        if self.arch not in ARCHITECTURES:
+            raise QGFError(f"Critic arch must be one of {', '.join(ARCHITECTURES)} (got {self.arch!r}).")
+        if self.arch == "transformer" and self.dim_model % self.n_heads:
+            raise QGFError(f"--heads {self.n_heads} does not divide --dim-model {self.dim_model}; pick a width that is a multiple of the heads.")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -41,10 +64,26 @@ class IQLConfig:
     weight_decay: float = 0.01  # AdamW weight decay (torch's default)
     batch_size: int = 16  # chunk transitions per step and per process
     grad_clip: float = 10.0  # max gradient norm, applied to Q and V separately
-    epochs: int = 20  # passes over the training split; the epoch with the lowest validation TD loss is kept
+    epochs: int = 20  # passes over the training split (ignored when `steps` is set)
+    steps: int | None = None  # training budget in optimizer steps per member (overrides epochs); None: epochs
+    eval_every: int | None = None  # with `steps`: validate (and maybe keep) every this many steps; None: steps // 20
+    target: str = "iql"  # "iql": bootstrapped IQL TD target (the paper); "mc": Monte-Carlo return of the episode
+    select_by: str = "td"  # keep the checkpoint with the lowest validation "td" loss (paper) or "return" loss (MSE to the realized return)
     members: int = 1  # K independently seeded critics (each with its own V), deployed as one K-headed critic
     seed: int = 0  # member k uses seed + k for its initialisation and data order; dropout draws from torch's RNG seeded with seed
     num_workers: int = 0  # DataLoader worker processes reading the chunk store
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGETS:
+            raise QGFError(f"Critic target must be one of {', '.join(TARGETS)} (got {self.target!r}).")
+        if self.select_by not in SELECTIONS:
+            raise QGFError(f"Checkpoint selection must be one of {', '.join(SELECTIONS)} (got {self.select_by!r}).")
+        if self.steps is not None and self.steps < 1:
+            raise QGFError(f"--steps must be at least 1 (got {self.steps}).")
+        if self.eval_every is not None and self.eval_every < 1:
+            raise QGFError(f"--eval-every must be at least 1 (got {self.eval_every}).")
+        if self.epochs < 1:
+            raise QGFError(f"--epochs must be at least 1 (got {self.epochs}).")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -53,3 +92,23 @@ class IQLConfig:
     def from_dict(cls, data: dict) -> "IQLConfig":
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in known})
+
+
+PRESETS: dict[str, tuple[CriticConfig, IQLConfig]] = {
+    # The paper's configuration, unchanged.
+    "paper": (CriticConfig(), IQLConfig()),
+    # Chosen by measurement on the built-in simulator (see the module docstring and docs/results.md).
+    "sim": (
+        CriticConfig(arch="mlp", dim_model=256, n_layers=2, dropout=0.1, zero_init_head=True),
+        IQLConfig(steps=6000, batch_size=64, target="iql", select_by="return"),
+    ),
+}
+DEFAULT_PRESET = "sim"
+
+
+def preset(name: str) -> tuple[CriticConfig, IQLConfig]:
+    """Fresh copies of a named (critic, training) configuration."""
+    if name not in PRESETS:
+        raise QGFError(f"Unknown critic preset {name!r}; choose one of {', '.join(PRESETS)}.")
+    critic, train = PRESETS[name]
+    return CriticConfig.from_dict(critic.to_dict()), IQLConfig.from_dict(train.to_dict())

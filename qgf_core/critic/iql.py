@@ -123,3 +123,46 @@ def td_errors(q: nn.Module, v: nn.Module, batch: dict[str, Tensor], discount: fl
     """Per-example squared TD error (Q(s, z, a) - y)^2 with y from V(s', z'); both models in eval mode."""
     y = td_target(batch["reward"], batch["terminal"], v(batch["next_state"], batch["next_tokens"]), discount)
     return (q(batch["state"], batch["tokens"], batch["actions"]) - y).pow(2)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The Monte-Carlo alternative (the method's later version trains on success-to-go from rollouts)
+# ---------------------------------------------------------------------------------------------------
+
+
+def monte_carlo_returns(frame, next_frame, reward, terminal, discount: float):
+    """Discounted return of each chunk's episode from that chunk on: G = r if terminal, else discount * G(next).
+
+    Arrays are per chunk (numpy); `next_frame` is the frame of the next chunk of the same episode (any
+    value where terminal). Chunks are resolved in decreasing frame order, since a next frame always
+    comes later in its episode. Returns float32 (C,).
+    """
+    import numpy as np
+
+    frame, next_frame = np.asarray(frame), np.asarray(next_frame)
+    reward, terminal = np.asarray(reward, dtype=np.float64), np.asarray(terminal).astype(bool)
+    row_of_frame = {int(f): i for i, f in enumerate(frame)}
+    returns = np.full(len(frame), np.nan)
+    for i in np.argsort(-frame, kind="stable"):
+        if terminal[i]:
+            returns[i] = reward[i]
+        else:
+            j = row_of_frame.get(int(next_frame[i]))
+            if j is None or np.isnan(returns[j]):
+                raise ValueError(f"chunk at frame {int(frame[i])} points at frame {int(next_frame[i])}, which is not a later chunk of this split")
+            returns[i] = reward[i] + discount * returns[j]
+    return returns.astype(np.float32)
+
+
+def mc_step(member: IQLMember, batch: dict[str, Tensor], config: IQLConfig) -> dict[str, float]:
+    """One Monte-Carlo regression step: L_Q = E[(Q(s, z, a) - G)^2], G the realized discounted return.
+
+    No value model and no bootstrapping; the target critic still follows by Polyak so the two
+    targets share the rest of the trainer.
+    """
+    q = member.q(batch["state"], batch["tokens"], batch["actions"])
+    q_loss = (q - batch["return"]).pow(2).mean()
+    q_grad = _optimize(member, member.q_opt, member.q, q_loss, config.grad_clip)
+    soft_update(member.q_target, member.online_q(), config.polyak)
+    return {"q_loss": q_loss.item(), "v_loss": float("nan"), "q_grad_norm": float(q_grad), "v_grad_norm": float("nan"),
+            "q_mean": q.detach().mean().item()}

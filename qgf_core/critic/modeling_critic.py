@@ -6,7 +6,14 @@ Both models are one Transformer encoder over a token sequence with a learned CLS
 
 Each input is projected to the model width, a learned position embedding (one per sequence slot) and
 a learned type embedding (cls / state / visual / action) are added, and a linear head reads the CLS
-output. Call signature everywhere: critic(state (B, S), tokens (B, N, D), actions (B, T, A)) -> (B,).
+output. `arch="mlp"` is the small alternative: every visual token is normalized and projected to a
+few features, and [state, projected tokens, flat chunk] goes through an MLP (same head).
+Call signature everywhere: critic(state (B, S), tokens (B, N, D), actions (B, T, A)) -> (B,).
+
+`zero_init_head` starts the head at zero, so a fresh critic outputs exactly 0 for every input: with a
+random head the normalized CLS output times the head weights is a near-constant offset (-0.66 to
++0.82 across seeds for 128 x 2), which bootstrapped targets with discount 0.99 and Polyak 0.005
+forget only over ~10^4 steps.
 """
 
 from __future__ import annotations
@@ -59,6 +66,8 @@ class _ChunkEncoder(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, num_layers=config.n_layers, enable_nested_tensor=False)
         self.out_norm = nn.LayerNorm(width) if config.norm_first else nn.Identity()
         self.head = nn.Linear(width, 1)
+        if config.zero_init_head:
+            nn.init.zeros_(self.head.weight), nn.init.zeros_(self.head.bias)
 
     def _sequence(self, state: Tensor, tokens: Tensor, actions: Tensor | None) -> Tensor:
         batch = state.shape[0]
@@ -88,6 +97,37 @@ class _ChunkEncoder(nn.Module):
         x = self._sequence(state.to(dtype), tokens.to(dtype), None if actions is None else actions.to(dtype))
         h = self.out_norm(self.encoder(x)[:, 0])
         return self.head(h).squeeze(-1)
+
+
+class _MLPEncoder(_ChunkEncoder):
+    """[state, per-token projected z (flattened), flat chunk] -> MLP -> one scalar per example."""
+
+    def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int | None, chunk_size: int | None):
+        nn.Module.__init__(self)
+        self.config = config
+        self.n_tokens, self.token_dim = int(token_shape[0]), int(token_shape[1])
+        self.state_dim = int(state_dim)
+        self.has_actions = action_dim is not None
+        self.action_dim = int(action_dim) if self.has_actions else None
+        self.chunk_size = int(chunk_size) if self.has_actions else 0
+        width, proj = config.dim_model, config.token_proj_dim
+        self.token_norm = nn.LayerNorm(self.token_dim) if config.token_norm else nn.Identity()
+        self.token_proj = nn.Linear(self.token_dim, proj)
+        n_in = self.state_dim + self.n_tokens * proj + (self.chunk_size * self.action_dim if self.has_actions else 0)
+        layers: list[nn.Module] = [nn.Linear(n_in, width), nn.GELU()]
+        for _ in range(config.n_layers - 1):
+            layers += [nn.Dropout(config.dropout), nn.Linear(width, width), nn.GELU()]
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(width, 1)
+        if config.zero_init_head:
+            nn.init.zeros_(self.head.weight), nn.init.zeros_(self.head.bias)
+
+    def _score(self, state: Tensor, tokens: Tensor, actions: Tensor | None) -> Tensor:
+        self._check(state, tokens, actions)
+        dtype = self.head.weight.dtype
+        z = self.token_proj(self.token_norm(tokens.to(dtype))).flatten(1)
+        parts = [state.to(dtype), z] + ([actions.to(dtype).flatten(1)] if self.has_actions else [])
+        return self.head(self.body(torch.cat(parts, dim=1))).squeeze(-1)
 
 
 class ChunkCritic(_ChunkEncoder):
@@ -127,9 +167,31 @@ class CriticEnsemble(nn.Module):
         return torch.stack([member(state, tokens, actions) for member in self.members], dim=-1)
 
 
-def build_critic(config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50) -> ChunkCritic:
-    return ChunkCritic(config, state_dim, tuple(token_shape), action_dim, chunk_size)
+class MLPChunkCritic(_MLPEncoder):
+    """Q(s, z, a) as an MLP (arch="mlp"); same call signature as ChunkCritic."""
+
+    def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50):
+        super().__init__(config, state_dim, token_shape, action_dim, chunk_size)
+
+    def forward(self, state: Tensor, tokens: Tensor, actions: Tensor) -> Tensor:
+        return self._score(state, tokens, actions)
 
 
-def build_value(config: CriticConfig, state_dim: int, token_shape: tuple[int, int]) -> ValueModel:
-    return ValueModel(config, state_dim, tuple(token_shape))
+class MLPValueModel(_MLPEncoder):
+    """V(s, z) as an MLP (arch="mlp")."""
+
+    def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int]):
+        super().__init__(config, state_dim, token_shape, None, None)
+
+    def forward(self, state: Tensor, tokens: Tensor) -> Tensor:
+        return self._score(state, tokens, None)
+
+
+def build_critic(config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50) -> nn.Module:
+    cls = MLPChunkCritic if config.arch == "mlp" else ChunkCritic
+    return cls(config, state_dim, tuple(token_shape), action_dim, chunk_size)
+
+
+def build_value(config: CriticConfig, state_dim: int, token_shape: tuple[int, int]) -> nn.Module:
+    cls = MLPValueModel if config.arch == "mlp" else ValueModel
+    return cls(config, state_dim, tuple(token_shape))

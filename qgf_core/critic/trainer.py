@@ -42,6 +42,31 @@ class TrainResult:
     examples_per_s: float = float("nan")  # training examples per second over this invocation (all members)
 
 
+def _is_finished(critic_dir: Path) -> bool:
+    config = Path(critic_dir) / "config.json"
+    try:
+        return json.loads(config.read_text()).get("finished", True) is not False
+    except (OSError, ValueError):
+        return False
+
+
+def _clear_unfinished(critic_dir: Path) -> None:
+    """Remove what an unfinished run left in its critic directory (never a finished critic)."""
+    for name in ("config.json", "model.safetensors", "curves.csv", "curves.png"):
+        path = Path(critic_dir) / name
+        if path.exists():
+            path.unlink()
+
+
+def mark_finished(critic_dir: Path) -> None:
+    """Flag the deployed critic as finished: only then does `--critic latest` pick it."""
+    from qgf_core.files import write_json_atomic
+
+    config = json.loads((Path(critic_dir) / "config.json").read_text())
+    config["finished"] = True
+    write_json_atomic(Path(critic_dir) / "config.json", config)
+
+
 def make_accelerator(device: str = "auto"):
     """An Accelerator on the requested device ("cpu" forces CPU even where CUDA exists)."""
     from accelerate import Accelerator
@@ -182,6 +207,88 @@ def validation_td_loss(member, loader, discount: float, accelerator) -> float:
     return float(total[0] / total[1])
 
 
+def validation_return_loss(member, loader, accelerator) -> float:
+    """Mean over all validation chunks of (Q(s,z,a) - G)^2, G the realized discounted return.
+
+    Unlike the TD loss, a shared offset c in Q costs c^2 on every chunk here, so selecting by it cannot
+    keep an offset critic.
+    """
+    import torch
+
+    q = member.online_q()
+    mode = q.training
+    q.eval()
+    total = torch.zeros(2, dtype=torch.float64, device=accelerator.device)
+    with torch.no_grad():
+        for batch in loader:
+            batch = _to(batch, accelerator.device)
+            err = (q(batch["state"], batch["tokens"], batch["actions"]) - batch["return"]).pow(2)
+            total[0] += err.double().sum()
+            total[1] += err.numel()
+    q.train(mode)
+    total = accelerator.reduce(total, reduction="sum")
+    return float(total[0] / total[1])
+
+
+class TransitionView:
+    """A split of the chunk store with each chunk's Monte-Carlo return added (key "return"), and the
+    visual tokens held in memory when they are small (the simulator's 32 x 64 tokens: ~8 KB a frame),
+    so training is not bound by HDF5 reads."""
+
+    MAX_PRELOAD_BYTES = 2 * 1024**3
+
+    def __init__(self, dataset, discount: float):
+        import numpy as np
+        import torch
+
+        from qgf_core.critic.iql import monte_carlo_returns
+
+        self.dataset, self.info = dataset, dataset.info
+        terminal = dataset.terminal.astype(bool)
+        self.returns = monte_carlo_returns(dataset.frame, dataset.next_frame, dataset.reward, terminal, discount)
+        frames = np.unique(np.concatenate([dataset.frame, dataset.next_frame]))
+        n_tok, dim = self.info.token_shape
+        self._tokens = None
+        if len(frames) * n_tok * dim * 4 <= self.MAX_PRELOAD_BYTES:
+            self._frame_row = np.full(int(frames.max()) + 1 if len(frames) else 0, -1, dtype=np.int64)
+            self._frame_row[frames] = np.arange(len(frames))
+            self._tokens = dataset._read_tokens(frames) if len(frames) else torch.zeros(0, n_tok, dim)
+        self._torch = torch
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitems__(self, indices):
+        import numpy as np
+
+        idx = np.asarray(indices, dtype=np.int64)
+        if self._tokens is None:
+            batch = self.dataset.__getitems__(indices)
+        else:
+            d = self.dataset
+            frames, next_frames = d.frame[idx], d.next_frame[idx]
+            t = self._torch
+            batch = {
+                "state": t.from_numpy(d.state[frames]),
+                "tokens": self._tokens[self._frame_row[frames]],
+                "actions": t.from_numpy(d.actions[idx]),
+                "reward": t.from_numpy(d.reward[idx]),
+                "terminal": t.from_numpy(d.terminal[idx]),
+                "next_state": t.from_numpy(d.state[next_frames]),
+                "next_tokens": self._tokens[self._frame_row[next_frames]],
+            }
+        batch["return"] = self._torch.from_numpy(self.returns[idx])
+        return batch
+
+    def __getitem__(self, index: int):
+        return {k: v[0] for k, v in self.__getitems__([int(index)]).items()}
+
+    collate = staticmethod(lambda data: data if isinstance(data, dict) else __import__("torch").utils.data.default_collate(data))
+
+    def close(self) -> None:
+        self.dataset.close()
+
+
 def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> None:
     """curves.csv (one row per finished epoch) and curves.png (losses; the selected epoch marked)."""
     import matplotlib
@@ -197,15 +304,23 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     writer.writerows(curves)
     atomic_write_text(critic_dir / "curves.csv", text.getvalue())
 
-    epochs = [row["epoch"] for row in curves]
+    import math
+
+    by_step = "step" in curves[0]
+    xs = [row["step" if by_step else "epoch"] for row in curves]
+    xlabel = "optimizer step" if by_step else "epoch"
     fig, (ax_train, ax_val) = plt.subplots(1, 2, figsize=(9, 3.5))
-    ax_train.plot(epochs, [row["train_q_loss"] for row in curves], marker="o", label="L_Q (train)")
-    ax_train.plot(epochs, [row["train_v_loss"] for row in curves], marker="o", label="L_V (train)")
-    ax_train.set_xlabel("epoch"), ax_train.set_yscale("log"), ax_train.legend(), ax_train.set_title("training losses")
-    ax_val.plot(epochs, [row["val_td_loss"] for row in curves], marker="o", label="validation TD loss")
+    for key, label in (("train_q_loss", "L_Q (train)"), ("train_v_loss", "L_V (train)")):
+        if any(math.isfinite(row.get(key, float("nan"))) for row in curves):
+            ax_train.plot(xs, [row[key] for row in curves], marker="o", label=label)
+    ax_train.set_xlabel(xlabel), ax_train.set_yscale("log"), ax_train.legend(), ax_train.set_title("training losses")
     best = next(row for row in curves if row["epoch"] == selected_epoch)
-    ax_val.scatter([selected_epoch], [best["val_td_loss"]], color="red", zorder=3, label=f"selected (epoch {selected_epoch})")
-    ax_val.set_xlabel("epoch"), ax_val.set_yscale("log"), ax_val.legend(), ax_val.set_title("validation TD loss")
+    for key, label in (("val_td_loss", "validation TD loss"), ("val_return_loss", "validation return loss")):
+        if any(math.isfinite(row.get(key, float("nan"))) for row in curves):
+            ax_val.plot(xs, [row[key] for row in curves], marker="o", label=label)
+    sel_key = "val_return_loss" if math.isfinite(best.get("val_return_loss", float("nan"))) and best.get("selected_by") == "return" else "val_td_loss"
+    ax_val.scatter([best["step" if by_step else "epoch"]], [best[sel_key]], color="red", zorder=3, label=f"selected ({xlabel} {best['step' if by_step else 'epoch']})")
+    ax_val.set_xlabel(xlabel), ax_val.set_yscale("log"), ax_val.legend(), ax_val.set_title("validation losses")
     from matplotlib.ticker import MaxNLocator
 
     for ax in (ax_train, ax_val):
@@ -231,7 +346,9 @@ def train_critic(
     show_progress: bool = True,
     console=None,
 ) -> TrainResult:
-    """Train K IQL critics on `chunk_file`; deploy the lowest-validation-TD-loss epoch to `critic_dir`."""
+    """Train K critics on `chunk_file` (IQL, or Monte-Carlo returns with `iql.target="mc"`) and deploy the
+    round with the lowest validation loss (`iql.select_by`) to `critic_dir`; `iql.steps` sets the budget
+    in optimizer steps, otherwise `iql.epochs` passes."""
     import torch
 
     from qgf_core.chunks.dataset import ChunkDataset
@@ -245,14 +362,21 @@ def train_critic(
 
     saved = load_run_state(run_dir) if resume else None
     if resume and saved is None:
-        raise QGFError(f"Nothing to resume: {run_dir / STATE_FILE} does not exist; start the run without --resume.")
+        if not critic_dir.exists() and not run_dir.exists():
+            raise QGFError(f"Nothing to resume: no run named {critic_dir.name!r} exists ({run_dir / STATE_FILE} is missing); start the run without --resume.")
+        if _is_finished(critic_dir):
+            raise QGFError(f"Critic {critic_dir.name!r} is finished and its run state {run_dir / STATE_FILE} is gone; train a new one with another --name.")
+        # Killed before its first validation: nothing was kept, so resuming is starting over (no dead end).
+        if console is not None:
+            console.print(f"[yellow]Run {critic_dir.name!r} stopped before its first checkpoint; starting it from the beginning.[/yellow]")
+        _clear_unfinished(critic_dir)
     if not resume and ((run_dir / STATE_FILE).exists() or (critic_dir / "config.json").exists()):
         raise QGFError(f"A run named {critic_dir.name!r} already exists ({critic_dir} or {run_dir}); pass --resume to continue it or choose another --name.")
     if saved is not None:
-        # The run's own settings win; only the number of epochs may be raised.
-        epochs = iql.epochs
+        # The run's own settings win; only the budget (epochs or steps) may be raised.
+        epochs, steps = iql.epochs, iql.steps
         critic_config = CriticConfig.from_dict(saved["critic_config"])
-        iql = IQLConfig.from_dict({**saved["iql_config"], "epochs": epochs})
+        iql = IQLConfig.from_dict({**saved["iql_config"], "epochs": epochs, **({"steps": steps} if steps is not None else {})})
 
     train_set, val_set = ChunkDataset(chunk_file, TRAIN), ChunkDataset(chunk_file, VAL)
     info = train_set.info
@@ -261,6 +385,7 @@ def train_critic(
             f"{chunk_file} has {len(train_set)} training and {len(val_set)} validation chunks; both splits are needed "
             "(label more episodes, then re-run `qgf align`)."
         )
+    train_set, val_set = TransitionView(train_set, iql.discount), TransitionView(val_set, iql.discount)
     chunk_sha = file_sha256(chunk_file)
     if saved is not None and saved["chunk_file_sha"] != chunk_sha:
         raise QGFError(f"{chunk_file} changed since run {run_dir.name!r} started (sha256 differs); start a new run with another --name.")
@@ -268,70 +393,95 @@ def train_critic(
     accelerator = make_accelerator(device)
     members = _build_members(critic_config, iql, info, accelerator)
     curves: list[dict] = []
-    best_epoch, best_loss, start_epoch = 0, float("inf"), 0
+    best_epoch, best_loss, start_round = 0, float("inf"), 0
     _prepare(members, accelerator)
     torch.manual_seed(iql.seed)  # dropout draws
+    rank, world = accelerator.process_index, accelerator.num_processes
+    steps_per_epoch = -(-len(epoch_order(len(train_set), iql.seed, 0, rank, world)) // iql.batch_size)
+    # The budget in optimizer steps per member, validated every `eval_every` steps ("rounds"); epoch mode is
+    # the special case of one round per epoch. Curves, selection and resuming all count rounds.
+    if iql.steps is not None:
+        eval_every = iql.eval_every or max(1, iql.steps // 20)
+        total_steps = iql.steps
+    else:
+        eval_every, total_steps = steps_per_epoch, iql.epochs * steps_per_epoch
+    rounds = -(-total_steps // eval_every)
     if saved is not None:
         for m, state in zip(members, saved["members"], strict=True):
             _load_member_state(m, state)
-        curves, best_epoch, best_loss, start_epoch = saved["curves"], saved["best_epoch"], saved["best_val_td_loss"], saved["epoch"]
+        curves, best_epoch, best_loss, start_round = saved["curves"], saved["best_epoch"], saved["best_val_td_loss"], saved["epoch"]
         _set_rng_state(saved["rng"])
-        if start_epoch >= iql.epochs:
-            raise QGFError(f"Run {run_dir.name!r} has already finished {start_epoch} epochs; pass a larger --epochs to continue it.")
+        if start_round >= rounds:
+            what = "--steps" if iql.steps is not None else "--epochs"
+            raise QGFError(f"Run {run_dir.name!r} has already finished its {total_steps} steps; pass a larger {what} to continue it.")
     for m in members:
         m.q.train(), m.v.train()
 
-    rank, world = accelerator.process_index, accelerator.num_processes
+    from qgf_core.critic.iql import mc_step
+
+    step_fn = mc_step if iql.target == "mc" else iql_step
     val_indices = list(range(rank, len(val_set), world))
-    val_loader = _loader(val_set, val_indices, iql.batch_size, iql.num_workers)
-    steps_per_member = -(-len(epoch_order(len(train_set), iql.seed, 0, rank, world)) // iql.batch_size)
+    val_loader = _loader(val_set, val_indices, max(iql.batch_size, 256), iql.num_workers)
     main = accelerator.is_main_process
+
+    def batches(k: int, first_step: int):
+        """Member k's batches from global step `first_step` on: epoch permutations back to back."""
+        epoch, offset = first_step // steps_per_epoch + 1, first_step % steps_per_epoch
+        while True:
+            indices = epoch_order(len(train_set), iql.seed + k, epoch, rank, world)[offset * iql.batch_size:]
+            yield from _loader(train_set, indices, iql.batch_size, iql.num_workers)
+            epoch, offset = epoch + 1, 0
 
     def member_tag(k: int) -> str:
         return f" member {k + 1}/{iql.members}" if iql.members > 1 else ""
-    examples, train_seconds = 0, 0.0
 
+    examples, train_seconds = 0, 0.0
+    unit = "round" if iql.steps is not None else "epoch"
     with progress(console) as bar:
-        task = bar.add_task("train", total=max(iql.epochs - start_epoch, 0) * iql.members * steps_per_member, info="", visible=show_progress and main)
-        for epoch in range(start_epoch + 1, iql.epochs + 1):
+        task = bar.add_task("train", total=max(total_steps - start_round * eval_every, 0) * iql.members, info="", visible=show_progress and main)
+        for rnd in range(start_round + 1, rounds + 1):
             started = time.perf_counter()
+            first, last = (rnd - 1) * eval_every, min(rnd * eval_every, total_steps)
             sums = {"q_loss": 0.0, "v_loss": 0.0, "q_mean": 0.0}
-            n_steps, epoch_examples = 0, 0
+            n_steps, round_examples = 0, 0
             for k, member in enumerate(members):
-                indices = epoch_order(len(train_set), iql.seed + k, epoch, rank, world)
-                for step, batch in enumerate(_loader(train_set, indices, iql.batch_size, iql.num_workers), start=1):
-                    stats = iql_step(member, _to(batch, accelerator.device), iql)
+                stream = batches(k, first)
+                for step in range(first + 1, last + 1):
+                    batch = next(stream)
+                    stats = step_fn(member, _to(batch, accelerator.device), iql)
                     for key in sums:
                         sums[key] += stats[key]
                     n_steps += 1
-                    epoch_examples += len(batch["reward"]) * world
-                    rate = epoch_examples / max(time.perf_counter() - started, 1e-9)
-                    bar.update(
-                        task,
-                        advance=1,
-                        info=f"epoch {epoch}/{iql.epochs}{member_tag(k)} step {step}/{steps_per_member} "
-                        f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s",
-                    )
+                    round_examples += len(batch["reward"]) * world
+                    rate = round_examples / max(time.perf_counter() - started, 1e-9)
+                    bar.update(task, advance=1, info=f"{unit} {rnd}/{rounds}{member_tag(k)} step {step}/{total_steps} "
+                               f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s")
             train_time = time.perf_counter() - started
-            val_losses = [validation_td_loss(m, val_loader, iql.discount, accelerator) for m in members]
-            val_loss = sum(val_losses) / len(val_losses)
+            td_losses = ([validation_td_loss(m, val_loader, iql.discount, accelerator) for m in members]
+                         if iql.target == "iql" else [float("nan")] * len(members))
+            return_losses = [validation_return_loss(m, val_loader, accelerator) for m in members]
+            td_loss, return_loss = sum(td_losses) / len(td_losses), sum(return_losses) / len(return_losses)
             row = {
-                "epoch": epoch,
+                "epoch": rnd,
                 "train_q_loss": sums["q_loss"] / n_steps,
                 "train_v_loss": sums["v_loss"] / n_steps,
-                "val_td_loss": val_loss,
+                "val_td_loss": td_loss,
+                "step": last,
+                "val_return_loss": return_loss,
+                "selected_by": iql.select_by,
                 "train_q_mean": sums["q_mean"] / n_steps,
-                "examples_per_s": epoch_examples / train_time,
+                "examples_per_s": round_examples / train_time,
                 "seconds": time.perf_counter() - started,
             }
             if len(members) > 1:
-                row.update({f"val_td_loss_{k}": loss for k, loss in enumerate(val_losses)})
+                row.update({f"val_td_loss_{k}": loss for k, loss in enumerate(td_losses)})
             curves.append(row)
-            examples, train_seconds = examples + epoch_examples, train_seconds + train_time
+            examples, train_seconds = examples + round_examples, train_seconds + train_time
 
-            improved = val_loss < best_loss
+            score = return_loss if iql.select_by == "return" else td_loss
+            improved = score < best_loss
             if improved:
-                best_epoch, best_loss = epoch, val_loss
+                best_epoch, best_loss = rnd, score
             if main:
                 if improved:
                     save_critic(
@@ -346,15 +496,16 @@ def train_critic(
                         chunk_file=str(chunk_file),
                         chunk_file_sha=chunk_sha,
                         selected_epoch=best_epoch,
-                        val_td_loss=best_loss,
+                        val_td_loss=td_loss,
                         train={**iql.to_dict(), "world_size": world},
-                        extra={"val_td_loss_members": val_losses},
+                        extra={"val_td_loss_members": td_losses, "selected_step": last, "val_return_loss": return_loss,
+                               "selected_by": iql.select_by, "finished": False},
                     )
                 write_curves(critic_dir, curves, best_epoch)
                 _save_run_state(
                     run_dir,
                     {
-                        "epoch": epoch,
+                        "epoch": rnd,
                         "members": [_member_state(m) for m in members],
                         "rng": _rng_state(),
                         "curves": curves,
@@ -369,10 +520,12 @@ def train_critic(
             accelerator.wait_for_everyone()
             if main and console is not None and show_progress:
                 console.print(
-                    f"epoch {epoch}: L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
-                    f"val TD {val_loss:.5f}{'  (best)' if improved else ''}  {row['examples_per_s']:.0f} ex/s"
+                    f"{unit} {rnd} (step {last}): L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
+                    f"val TD {td_loss:.5f}  val return {return_loss:.5f}{'  (kept)' if improved else ''}  {row['examples_per_s']:.0f} ex/s"
                 )
     train_set.close(), val_set.close()
+    if main:
+        mark_finished(critic_dir)
     return TrainResult(
         critic_dir=critic_dir,
         run_dir=run_dir,
