@@ -236,3 +236,16 @@ def test_bad_options_are_one_sentence():
     for kw, match in ((dict(chunks=1), "--chunks"), (dict(at="middle"), "--at"), (dict(replan_every=0), "--replan-every")):
         with pytest.raises(QGFError, match=match):
             _config(**kw)
+
+
+@pytest.mark.slow
+def test_two_worker_processes_give_the_same_numbers(tiny_probe, tmp_path):
+    """`--workers 2` (spawned processes, each with its own policy and simulator) reproduces the in-process probe."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "pool.json"
+    run = subprocess.run([sys.executable, "-m", "qgf_cli.main", "probe", "--data-dir", str(tmp_path), "--states", "2", "--chunks", "3",
+                          "--rollouts", "2", "--timeout-s", f"{TIMEOUT_S:g}", "--replan-every", str(REPLAN), "--workers", "2",
+                          "--device", "cpu", "--out", str(out)], capture_output=True, text=True, cwd=REPO, env=env, timeout=900)
+    assert run.returncode == 0, run.stderr
+    strip = lambda s: {k: v for k, v in s.items() if "wall" not in k}  # noqa: E731
+    assert [strip(s) for s in json.loads(out.read_text())["states"]] == [strip(s) for s in tiny_probe[1]["states"]]

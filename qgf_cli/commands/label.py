@@ -11,13 +11,21 @@ SHORTCUTS = {"s": "success", "f": "failure", "t": "timeout"}
 
 
 def _episode_rows(dataset: Path) -> list[dict]:
-    """Index, duration, outcome and how it was set, for every episode of the dataset."""
+    """Index, duration, outcome and how it was set, for every complete episode of the dataset.
+
+    Reads a torn recording too (an interrupted `qgf record`): its incomplete last episode is left out
+    of the table, and the consistency check below the table says so.
+    """
     from qgf_core.errors import QGFError
-    from qgf_core.rollouts.dataset import episode_lengths
+    from qgf_core.rollouts.dataset import read_info
     from qgf_core.rollouts.labels import read_labels
+    from qgf_core.rollouts.recovery import INFO_BACKUP, scan_recording
     from qgf_core.rollouts.session import read_session
 
-    lengths = episode_lengths(dataset)
+    if not (Path(dataset) / INFO_BACKUP).exists():
+        read_info(dataset)  # one sentence when it does not exist or is not a LeRobotDataset
+    scan = scan_recording(dataset)
+    lengths = [scan.rows[i].length for i in range(scan.complete)]
     labels = read_labels(dataset)
     try:
         session = read_session(dataset)
@@ -83,7 +91,8 @@ def command(
     dataset: Annotated[Path, typer.Argument(help="A dataset directory written by `qgf record` (data/raw/<name>).", show_default=False)],
     episode: Annotated[Optional[int], typer.Option("--episode", "-e", help="Episode index to label (with --outcome).", show_default=False)] = None,
     outcome: Annotated[Optional[str], typer.Option("--outcome", "-o", help="success, failure or timeout (with --episode).", show_default=False)] = None,
-    list_only: Annotated[bool, typer.Option("--list", help="Print the table of episodes and their outcomes, change nothing.")] = False,
+    list_only: Annotated[bool, typer.Option("--list", help="Print the table of episodes and their outcomes and check that the dataset, labels and session agree; change nothing.")] = False,
+    repair: Annotated[bool, typer.Option("--repair", help="Roll an interrupted recording back to its last complete episode so every file agrees, then print the table.")] = False,
 ) -> None:
     """Show each episode's outcome and how it was set; set outcomes by hand.
 
@@ -95,20 +104,38 @@ def command(
     Example: qgf label data/raw/baseline-20250101-120000 --episode 3 --outcome failure
 
     Example: qgf label data/raw/baseline-20250101-120000 --list
+
+    `--list` ends with one line saying whether meta/info.json, the episode metadata, qgf_session.json
+    and qgf_labels.json agree; `--repair` (and any labelling) first rolls back an episode that an
+    interrupted `qgf record` left half-saved.
     """
     from rich.console import Console
+    from rich.markup import escape
 
     from qgf_core.errors import QGFError
+    from qgf_core.rollouts.dataset import read_info
     from qgf_core.rollouts.labels import check_outcome, set_label
+    from qgf_core.rollouts.recovery import check_consistency, recover_recording
 
     console = Console()
-    rows = _episode_rows(dataset)  # also checks that the dataset exists and is a LeRobotDataset
     if (episode is None) != (outcome is None):
         raise QGFError("Pass --episode N and --outcome success|failure|timeout together (or neither, to label interactively).")
-    if list_only and episode is not None:
-        raise QGFError("--list only prints the table; leave out --episode/--outcome, or --list.")
-    if list_only:
+    if list_only and (episode is not None or repair):
+        raise QGFError("--list only prints the table; leave out --episode/--outcome/--repair, or --list.")
+    if not list_only:  # any change to the labels starts from a recording whose files agree
+        if not Path(dataset).is_dir():
+            read_info(dataset)  # says that it does not exist
+        report = recover_recording(dataset)
+        if report.busy:
+            raise QGFError(f"{dataset} is being recorded right now; label it once `qgf record` has finished.")
+        for line in report.lines():
+            console.print(escape(line))
+    rows = _episode_rows(dataset)  # also checks that the dataset exists and is a LeRobotDataset
+    if list_only or repair:
         console.print(_table(dataset, rows))
+        check = check_consistency(dataset)
+        for line in check.lines():
+            console.print(escape(line), style=None if check.ok else "red", soft_wrap=True)
         return
     if episode is not None:
         value = check_outcome(SHORTCUTS.get(outcome.strip().lower(), outcome))

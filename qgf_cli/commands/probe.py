@@ -83,10 +83,17 @@ def command(
 
     plan_states(config)  # bad sessions fail here, before the progress bar
 
+    try:
+        from qgf_cli.errors import note_finished  # what Ctrl-C says was kept
+    except ImportError:
+        note_finished = None
+
     with progress(console) as bar:
         task = bar.add_task("probe", total=states, info="")
 
         def on_progress(f: dict) -> None:
+            if note_finished is not None and f["states_done"]:
+                note_finished(f"states: {f['states_done']}/{f['states_total']} in {out} (rerun the same command to resume)")
             bar.update(task, completed=f["states_done"],
                        info=f"{f['rollouts_done']}/{f['rollouts_total']} rollouts, {f['rollouts_per_s']:.2f} rollouts/s"
                        + (f", {f['resumed']} states resumed" if f["resumed"] else ""))

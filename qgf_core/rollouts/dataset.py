@@ -9,13 +9,18 @@ lerobot 0.6.1 keeps one parquet writer open across episodes and writes the parqu
 buffered episode metadata only in `finalize()`: a killed process would leave every episode of the
 session unreadable. `RolloutWriter` therefore finalizes after every saved episode and reopens the
 dataset with `LeRobotDataset.resume` for the next one (one parquet file per episode, which lerobot
-reads as any other multi-file dataset), so a kill loses at most the episode in progress.
+reads as any other multi-file dataset), so a kill loses at most the episode in progress. What a kill
+in the middle of saving leaves behind is rolled back by `qgf_core.rollouts.recovery` on the next open;
+the writer holds the recording lock that keeps other processes from "repairing" an episode it is
+still writing, and keeps a backup of info.json as of the last complete episode.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -125,7 +130,11 @@ def episode_lengths(root: Path) -> list[int]:
     info = read_info(root)
     lengths: dict[int, int] = {}
     for path in sorted((Path(root) / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-        table = pq.read_table(path, columns=["episode_index", "length"]).to_pydict()
+        try:
+            table = pq.read_table(path, columns=["episode_index", "length"]).to_pydict()
+        except Exception as exc:  # noqa: BLE001 - pyarrow raises several types for a torn file
+            raise QGFError(f"{path} cannot be read ({str(exc).splitlines()[0]}): a recording was interrupted while "
+                           f"saving an episode; `qgf label {root} --repair` rolls it back to the last complete one.") from None
         for idx, length in zip(table["episode_index"], table["length"], strict=True):
             lengths[int(idx)] = int(length)
     total = int(info.get("total_episodes", len(lengths)))
@@ -162,14 +171,22 @@ class RolloutWriter:
         import datasets
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        from qgf_core.rollouts import recovery
+
         datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury the recording's own bar
         self.root = Path(root)
+        recovery.check_dataset_path(self.root)
         self.repo_id = repo_id_for(self.root)
         self.features = features
         self._dataset: LeRobotDataset | None = None
         self._zeros_chunk = np.zeros(features["chunk.actions"]["shape"], dtype=np.float32)
         use_videos = any(spec["dtype"] == "video" for spec in features.values())
         if resume:
+            report = recovery.recover_recording(self.root, keep_lock=True)
+            if report.busy:
+                raise QGFError(f"Another process is recording into {self.root} right now; wait for it to finish, or record into another --name/--out.")
+            for line in report.lines():  # `qgf record` has normally done this already (then there is nothing left)
+                print(line, file=sys.stderr)
             info = read_info(self.root)
             if int(info.get("fps", fps)) != fps:
                 raise QGFError(f"{self.root} was recorded at {info.get('fps')} fps, this run records at {fps}; use a new --name.")
@@ -178,15 +195,23 @@ class RolloutWriter:
             self._remove_unsaved_frames()
         else:
             if self.root.exists() and any(self.root.iterdir()):
-                raise QGFError(f"{self.root} already exists and is not empty; pass --resume to append or choose another --name/--out.")
+                raise QGFError(f"{self.root} already exists and is not empty; pass --resume to append to it or choose another --name/--out.")
             if self.root.exists():
+                recovery.release_lock(self.root)
                 self.root.rmdir()  # lerobot's create() wants to make the directory itself
-            self._dataset = LeRobotDataset.create(
-                repo_id=self.repo_id, fps=fps, features=features, root=self.root,
-                robot_type=robot_type, use_videos=use_videos, video_backend="pyav",
-            )
-            self._dataset.finalize()  # an empty, valid dataset on disk before the first episode
+            try:
+                self._dataset = LeRobotDataset.create(
+                    repo_id=self.repo_id, fps=fps, features=features, root=self.root,
+                    robot_type=robot_type, use_videos=use_videos, video_backend="pyav",
+                )
+                recovery.acquire_lock(self.root)
+                self._dataset.finalize()  # an empty, valid dataset on disk before the first episode
+            except OSError as exc:
+                if recovery.is_no_space(exc):
+                    raise recovery.no_space_error(self.root, exc, "create the dataset") from None
+                raise
             self._dataset = None
+            self._backup_info()
 
     @property
     def num_episodes(self) -> int:
@@ -206,21 +231,68 @@ class RolloutWriter:
             shutil.rmtree(images)
 
     def add_frame(self, frame: dict) -> None:
+        from qgf_core.rollouts import recovery
+
         if frame.get("chunk.actions") is None:
             frame = {**frame, "chunk.actions": self._zeros_chunk}
-        self._open().add_frame(frame)
+        try:
+            self._open().add_frame(frame)  # writes each camera image to a temporary PNG
+        except OSError as exc:
+            if recovery.is_no_space(exc):
+                raise recovery.no_space_error(self.root, exc, "record the episode") from None
+            raise
 
     def save_episode(self) -> int:
-        """Write the buffered episode and finalize the files; returns its episode index."""
+        """Write the buffered episode and finalize the files; returns its episode index.
+
+        A full disk while saving drops this episode (rolled back at once) and raises one sentence;
+        every episode saved before stays readable.
+        """
         import datasets
+
+        from qgf_core.rollouts import recovery
 
         dataset = self._open()
         index = dataset.meta.total_episodes
         datasets.disable_progress_bars()  # lerobot turns them back on after each of its own calls
-        dataset.save_episode()
-        dataset.finalize()
+        try:
+            dataset.save_episode()
+            dataset.finalize()
+        except OSError as exc:
+            if not recovery.is_no_space(exc):
+                raise
+            self._abandon(dataset)
+            with contextlib.suppress(Exception):  # the next open repairs whatever this could not
+                recovery.recover_recording(self.root, keep_lock=True)
+            raise recovery.no_space_error(self.root, exc, f"save episode {index}") from None
         self._dataset = None
+        self._backup_info()
         return index
+
+    def _abandon(self, dataset) -> None:
+        """Give up a dataset whose save failed: close what can be closed, and make sure lerobot's
+        finalize-on-garbage-collection does not write this episode's metadata after the rollback."""
+        import contextlib
+
+        with contextlib.suppress(Exception):
+            dataset.finalize()
+        for part in (getattr(dataset, "writer", None), getattr(dataset, "meta", None)):
+            if part is not None and hasattr(part, "_finalized"):
+                part._finalized = True  # lerobot's own idempotence flag: its __del__ then does nothing
+            buffer = getattr(part, "_metadata_buffer", None)
+            if isinstance(buffer, list):
+                buffer.clear()
+        self._dataset = None
+        self._remove_unsaved_frames()
+
+    def _backup_info(self) -> None:
+        """meta/info.json as of the last complete episode (lerobot rewrites info.json in place, so a kill
+        at the wrong instant can leave it empty; recovery restores it from this copy)."""
+        from qgf_core.files import write_json_atomic
+        from qgf_core.rollouts.recovery import INFO_BACKUP
+
+        with contextlib.suppress(OSError):  # a backup that cannot be written only weakens a later repair
+            write_json_atomic(self.root / INFO_BACKUP, json.loads((self.root / INFO_FILE).read_text()))
 
     def discard_episode(self) -> None:
         if self._dataset is not None:
@@ -231,12 +303,27 @@ class RolloutWriter:
         self._remove_unsaved_frames()
 
     def close(self) -> None:
+        from qgf_core.rollouts.recovery import release_lock
+
         self.discard_episode()
+        release_lock(self.root)
 
 
 def open_dataset(root: Path, **kwargs):
-    """Read a recorded session with lerobot's own `LeRobotDataset` (offline, from `root`)."""
+    """Read a recorded session with lerobot's own `LeRobotDataset` (offline, from `root`).
+
+    A recording torn by a kill is rolled back to its last complete episode first (saying so on stderr),
+    so lerobot always finds every file it needs on disk and never turns to the hub.
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from qgf_core.rollouts.recovery import recover_recording
+
     read_info(root)
-    return LeRobotDataset(repo_id_for(root), root=root, video_backend="pyav", **kwargs)
+    for line in recover_recording(root).lines():
+        print(line, file=sys.stderr)
+    try:
+        return LeRobotDataset(repo_id_for(root), root=root, video_backend="pyav", **kwargs)
+    except (OSError, ValueError, KeyError) as exc:
+        raise QGFError(f"lerobot could not read {root} ({exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                       f"`qgf label {root} --list` shows what is wrong.") from None

@@ -67,7 +67,14 @@ def write_labels(dataset_dir: Path, labels: dict[int, Label]) -> None:
         "version": LABELS_VERSION,
         "episodes": {str(k): vars(v) for k, v in sorted(labels.items())},
     }
-    write_json_atomic(labels_path(dataset_dir), payload)
+    from qgf_core.rollouts.recovery import is_no_space, no_space_error
+
+    try:
+        write_json_atomic(labels_path(dataset_dir), payload)
+    except OSError as exc:
+        if is_no_space(exc):
+            raise no_space_error(Path(dataset_dir), exc, f"write {LABELS_FILE}") from None
+        raise
 
 
 def set_label(dataset_dir: Path, episode_index: int, outcome: str, source: str, *, known_episodes: int | None = None) -> Label:

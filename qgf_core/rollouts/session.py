@@ -60,7 +60,10 @@ def read_session(dataset_dir: Path) -> Session:
     if not Path(dataset_dir).exists():
         raise QGFError(f"Dataset directory {dataset_dir} does not exist.")
     if not path.exists():
-        raise QGFError(f"{dataset_dir} has no {SESSION_FILE}; it was not recorded by `qgf record` (pass --condition/--policy where supported).")
+        raise QGFError(
+            f"{dataset_dir} has no {SESSION_FILE}: it was not recorded by `qgf record` (pass --condition/--policy where "
+            f"supported), or its recording was interrupted before the first episode (then `qgf record --out {dataset_dir}` starts it afresh)."
+        )
     try:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -75,4 +78,11 @@ def read_session(dataset_dir: Path) -> Session:
 
 
 def write_session(dataset_dir: Path, session: Session) -> None:
-    write_json_atomic(session_path(dataset_dir), session.to_dict())
+    from qgf_core.rollouts.recovery import is_no_space, no_space_error
+
+    try:
+        write_json_atomic(session_path(dataset_dir), session.to_dict())
+    except OSError as exc:
+        if is_no_space(exc):
+            raise no_space_error(Path(dataset_dir), exc, f"write {SESSION_FILE}") from None
+        raise
