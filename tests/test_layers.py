@@ -15,10 +15,7 @@ LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"  # installed by the 
 
 # Imports that run up the layers today, each being removed by issue 15's sampling-path work (the lead's
 # files). The test fails on any import not listed here; delete a line when its import is gone.
-KNOWN_VIOLATIONS = {
-    "qgf_core.rollouts.recorder -> qgf_core.serve.client",  # rollouts must not import serve
-    "qgf_core.sim_robot.sim_robot -> qgf_core.rollouts.recorder",  # sim_robot must not import the recorder
-}
+KNOWN_VIOLATIONS: set[str] = set()  # none left: the recorder gets its remote source from the CLI, names live in sim
 
 
 def _lint(cwd: Path) -> tuple[int, set[str], str]:

@@ -27,7 +27,7 @@ def default_name(condition: str) -> str:
 
 @guidance_options
 def command(
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record (appended after existing ones with --resume).")] = 10,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record in this run; with --resume, this many more are appended after the finished ones (a count to add, not a total).")] = 10,
     name: Annotated[Optional[str], typer.Option("--name", help="Session name: the dataset goes to data/raw/<name> (default: condition + timestamp).", show_default=False)] = None,
     policy: PolicyOpt = None,
     critic: CriticOpt = None,
@@ -38,7 +38,7 @@ def command(
     replan_every: Annotated[int, typer.Option("--replan-every", help="Execute this many actions of each 50-step chunk before asking for the next (smaller: overlapping chunks).")] = 50,
     image_size: Annotated[int, typer.Option("--image-size", help="Simulator: camera image height = width in pixels (the shipped policy sees 64).")] = 64,
     out: Annotated[Optional[Path], typer.Option("--out", help="Dataset directory (default: data/raw/<name>).", show_default=False)] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Append episodes to an existing dataset recorded with the same settings.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Append episodes to an existing dataset recorded with the same settings (an episode an interrupted run left half-saved is rolled back first, and said so).")] = False,
     device: DeviceOpt = "auto",
     data_dir: DataDirOpt = None,
     robot_config: Annotated[Optional[Path], typer.Option("--robot-config", help="A lerobot RobotConfig file (json/yaml, as lerobot-record uses) to record on a robot instead of the simulator.", show_default=False)] = None,
@@ -84,12 +84,18 @@ def command(
 
     from qgf_core.rollouts.recorder import RecordRequest, record
 
+    remote_source = None
+    if server is not None:
+        from qgf_core.serve.client import RemoteChunkSource
+
+        remote_source = RemoteChunkSource(server)
+
     request = RecordRequest(
         root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, guidance=guidance if critic_dir is not None else None,
         condition=condition or (None if server is not None else default_condition(critic, beta)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
-        workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale,
+        workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source,
     )
     figures = record(request, console=console)
     rate = f"{figures.successes}/{figures.done}"

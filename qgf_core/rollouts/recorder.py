@@ -30,6 +30,10 @@ from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import set_label
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
+from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
+from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
+from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
+from qgf_core.sim.configuration_sim import TASK
 
 GUIDANCE_LOG = "qgf_guidance.json"  # per-chunk guidance diagnostics beside the dataset
 
@@ -43,7 +47,7 @@ class RecordConfig:
     replan_every: int = 50  # actions of each 50-step chunk executed before asking for the next (1..50)
     timeout_s: float = 180.0  # the paper's clock: seconds from the first motion until a timeout
     fps: int = FPS  # control rate (frames per second)
-    task: str = "put the water bottle into the box"  # language instruction given to the policy
+    task: str = TASK  # language instruction given to the policy
     scene_repeats: int = 1  # simulator: K episodes in a row share a scene, each with its own sampler noise
     workers: int = 1  # simulator: episodes run in this many processes, written in episode order
 
@@ -438,9 +442,6 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
 
 # ----------------------------------------------------------------------------- `qgf record` end to end
 
-SIM_CAMERAS = ("body", "wrist")
-SIM_STATE_NAMES = (*[f"joint{i}.pos" for i in range(1, 8)], "gripper.pos")  # gripper.pos: gripper-closed flag (0/1)
-SIM_ACTION_NAMES = (*[f"joint{i}.pos" for i in range(1, 8)], "gripper.pos")  # gripper.pos: command 0 open .. 1 closed
 
 
 @dataclass
@@ -466,6 +467,7 @@ class RecordRequest:
     workers: int = 1  # simulator: parallel episode processes (episodes still seeded and written in order)
     scene_repeats: int = 1  # simulator: K consecutive episodes share a scene (each its own sampler noise)
     noise_scale: float = 1.0  # multiply the sampler's initial noise (exploration for critic data; 1: stock)
+    remote_source: Any = None  # with `server`: the connected qgf_core.serve.client.RemoteChunkSource
     outcome_from: list[str] | None = None  # robot: scripted operator answers (tests, unattended runs)
     prompt: Callable[[str], str] | None = None  # robot: how the operator is asked (default: the terminal)
     operator_stop: Callable[[int, float], bool] | None = None  # robot: scripted "end this episode now" (episode, s since first motion)
@@ -495,11 +497,10 @@ def _chunk_source(request: RecordRequest, seed: int):
     from qgf_core.device import resolve_device
 
     if request.server is not None:
-        try:
-            from qgf_core.serve.client import RemoteChunkSource
-        except ImportError:
-            raise QGFError("--server needs qgf_core.serve.client (the `qgf serve` client), which this install does not have; leave --server out.") from None
-        source = RemoteChunkSource(request.server)
+        # Built by the caller (qgf_cli imports qgf_core.serve.client): rollouts stays below serve.
+        if request.remote_source is None:
+            raise QGFError("--server needs a remote chunk source; record through `qgf record --server` (or pass RecordRequest.remote_source).")
+        source = request.remote_source
         # What the server runs (policy, critic, guidance) is what this session records.
         return source, source.policy_identity, source.critic_identity, source.guidance, list(source.camera_keys) or None
 
@@ -590,8 +591,10 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     from qgf_core import __version__
     from qgf_core.progress import progress
     from qgf_core.rollouts.dataset import RolloutWriter
+    from qgf_core.rollouts.recovery import open_recording
     from qgf_core.rollouts.session import read_session
 
+    request.resume = open_recording(request.root, resume=request.resume, episodes=request.episodes, console=console)  # torn episode rolled back
     seed = request.seed
     if request.resume and seed is None:
         seed = read_session(request.root).seed

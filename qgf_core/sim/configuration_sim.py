@@ -8,6 +8,10 @@ from qgf_core.errors import QGFError
 
 TASK = "put the water bottle into the box"
 CAMERAS = ("body", "wrist")
+# Joint and gripper names as lerobot's arms spell them: one spelling for the recorder, the simulator
+# robot, the served client and the datasets.
+STATE_NAMES = (*[f"joint{i}.pos" for i in range(1, 8)], "gripper.pos")  # gripper.pos: gripper-closed flag (0/1)
+ACTION_NAMES = STATE_NAMES  # joint position targets, gripper.pos: command 0 open .. 1 closed
 # Names accepted in `SimConfig.perturbations`; "distractor" is the same as `distractor=True`.
 PERTURBATIONS = ("distractor", "lighting", "table_texture")
 

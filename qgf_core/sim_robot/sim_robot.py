@@ -13,9 +13,7 @@ from typing import Any
 import numpy as np
 from lerobot.robots.robot import Robot
 
-from qgf_core.rollouts.recorder import SIM_ACTION_NAMES as ACTION_NAMES
-from qgf_core.rollouts.recorder import SIM_CAMERAS as CAMERAS
-from qgf_core.rollouts.recorder import SIM_STATE_NAMES as STATE_NAMES
+from qgf_core.sim.configuration_sim import ACTION_NAMES, CAMERAS, STATE_NAMES
 from qgf_core.sim_robot.config_sim_robot import SimRobotConfig
 
 
