@@ -312,9 +312,9 @@ def _why_missing(scan: Scan, i: int) -> str:
         if rel.startswith("meta/"):
             return f"its episode metadata {rel} {why}"
     for rel, why in scan.torn.items():
-        return f"its frames {rel} {why}"
+        return f"its frames file {rel} {why}"
     for rel in scan.orphans:
-        return f"its frames {rel} were written but its episode metadata never was"
+        return f"its frames file {rel} was written but its episode metadata never was"
     total = int((scan.info or {}).get("total_episodes", 0))
     if total > i:
         return f"{INFO} counts it but it has no episode metadata"
@@ -325,7 +325,7 @@ def _row_problem(scan: Scan, row: EpisodeRow, expected_start: int, cache: dict) 
     if row.start != expected_start or row.stop - row.start != row.length:
         return f"its metadata places it at frames {row.start}-{row.stop} but the previous episode ends at {expected_start}"
     if row.data_file in scan.torn:
-        return f"its frames {row.data_file} {scan.torn[row.data_file]}"
+        return f"its frames file {row.data_file} {scan.torn[row.data_file]}"
     path = scan.root / row.data_file
     if not path.exists():
         return f"its frames file {row.data_file} is missing"
@@ -334,7 +334,7 @@ def _row_problem(scan: Scan, row: EpisodeRow, expected_start: int, cache: dict) 
             cache[row.data_file] = _read_parquet(path, ["episode_index", "index", "frame_index"]).to_pydict()
         except Exception as exc:  # noqa: BLE001
             scan.torn[row.data_file] = _parquet_problem(path, exc)
-            return f"its frames {row.data_file} {scan.torn[row.data_file]}"
+            return f"its frames file {row.data_file} {scan.torn[row.data_file]}"
     table = cache[row.data_file]
     mine = [(idx, frame) for ep, idx, frame in zip(table["episode_index"], table["index"], table["frame_index"], strict=True) if ep == row.index]
     if len(mine) != row.length:
@@ -386,7 +386,7 @@ class RecoveryReport:
             out.append(f"{self.root} is being recorded by another process right now; nothing was checked or rolled back.")
         for index, why in self.dropped:
             kept = f"episodes 0-{self.kept - 1} are kept" if self.kept else "no finished episode was lost"
-            out.append(f"Dropped episode {index} of {self.root}: {why} (the recording was interrupted while saving it); {kept}.")
+            out.append(f"Dropped episode {index} of {self.root} ({why}): the recording was interrupted while saving it; {kept}.")
         for index in self.rebuilt:
             out.append(f"Episode {index} was saved and labelled but missing from {SESSION_FILE} (interrupted just before); its entry was rebuilt.")
         out += self.notes
@@ -766,6 +766,11 @@ def open_recording(root: Path, *, resume: bool, episodes: int | None = None, say
         raise QGFError(f"Another process is recording into {root} right now; wait for it to finish, or record into another --name/--out.")
     for line in report.lines():
         say(line)
+    if resume and report.kept > 0 and not (root / SESSION_FILE).exists():
+        raise QGFError(
+            f"{root} holds {report.kept} finished episode(s) but no {SESSION_FILE}, so qgf cannot check that this run's "
+            f"policy and settings match theirs; record into a new --name/--out (those episodes stay readable: `qgf label {root} --list`)."
+        )
     if report.fresh:
         if resume:
             say(f"Nothing to resume in {root}: recording {episodes or ''} episode(s) from the start instead.".replace("  ", " "))
