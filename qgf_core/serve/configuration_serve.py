@@ -20,9 +20,14 @@ SERVED_METADATA = "qgf-served"
 """gRPC trailing-metadata key on Ready's answer: JSON of the served policy, critic and guidance."""
 
 UNPICKLE_WARNING = (
-    "lerobot's async-inference protocol unpickles every payload it receives, so anyone who can reach "
-    "this port can run code on this machine; expose it only on a trusted network."
+    "lerobot's async-inference protocol has no authentication or encryption: anyone who can reach this port "
+    "can drive the policy, read the actions it sends, reset the connected robot's session and use this machine's "
+    "accelerator (payloads are unpickled by an allow-list, so they cannot run code); expose it only on a trusted network."
 )
+"""The warning printed for a non-loopback bind (the name is historical: payloads are no longer plainly unpickled)."""
+
+MAX_OBSERVATION_BYTES = 64 * 1024 * 1024
+"""One observation stream at most (three 1080p RGB cameras are 19 MB); larger ones are refused."""
 
 
 @dataclass
@@ -31,7 +36,7 @@ class ServeConfig:
 
     host: str = "127.0.0.1"  # address to bind; a non-loopback address needs allow_remote
     port: int = DEFAULT_PORT  # TCP port; 0 picks a free one (the bound port is reported)
-    allow_remote: bool = False  # permit binding to a non-loopback address (the protocol unpickles payloads)
+    allow_remote: bool = False  # permit binding to a non-loopback address (the protocol has no authentication)
     policy: str | None = None  # SmolVLA checkpoint dir or hub id; None: the critic's policy, else the shipped one
     critic: str | None = "latest"  # critic directory, "latest" (newest under data/critics/), or None: frozen baseline
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)  # beta, clipping, ensemble, gate, best-of-N
@@ -43,6 +48,7 @@ class ServeConfig:
     noise_seed: int | None = None  # seed of the sampler noise, reset at each client's Ready; None: fresh randomness
     obs_queue_timeout: float = 2.0  # seconds GetActions waits for an observation before answering empty
     max_workers: int = 4  # gRPC worker threads (lerobot's stock server uses 4)
+    max_observation_bytes: int = MAX_OBSERVATION_BYTES  # one observation stream; larger ones are refused (RESOURCE_EXHAUSTED)
 
     def __post_init__(self) -> None:
         if not 0 <= int(self.port) <= 65535:
@@ -51,6 +57,8 @@ class ServeConfig:
             raise QGFError(f"--log-every must be >= 0 (got {self.log_every}).")
         if self.fps <= 0:
             raise QGFError(f"--fps must be positive (got {self.fps}).")
+        if not int(self.max_observation_bytes) > 0:
+            raise QGFError(f"max_observation_bytes must be positive (got {self.max_observation_bytes}).")
 
 
 def is_loopback(host: str) -> bool:
@@ -69,8 +77,9 @@ def check_bind_address(host: str, allow_remote: bool) -> str | None:
         return None
     if not allow_remote:
         raise QGFError(
-            f"Refusing to bind to {host}: the async-inference protocol unpickles every payload, so anyone who can reach "
-            "the port could run code here; pass --allow-remote on a trusted network, or keep 127.0.0.1 and use an SSH tunnel."
+            f"Refusing to bind to {host}: the async-inference protocol has no authentication or encryption, so anyone who can "
+            "reach the port could drive the policy and reset the robot's session; pass --allow-remote on a trusted network, "
+            "or keep 127.0.0.1 and use an SSH tunnel."
         )
     return f"Serving on {host}, reachable from other machines: {UNPICKLE_WARNING}"
 

@@ -4,11 +4,16 @@ The stock `robot_client` (any robot lerobot drives) talks to it unchanged: Ready
 SendPolicyInstructions -> SendObservations / GetActions, every payload a pickle. What changes is on
 this side only:
 
+- every payload is unpickled by `safe_pickle.safe_loads`, whose allow-list holds only what the
+  protocol carries (lerobot's dataclasses, numpy arrays, torch tensors, plain builtins): a payload
+  that names anything else is refused before it is built (INVALID_ARGUMENT), so it cannot run code;
+  one gRPC message is at most 4 MiB and one observation stream at most `max_observation_bytes`;
 - the policy (and the critic it belongs to) is loaded once at start-up through `load_policy` /
   `load_critic`; SendPolicyInstructions checks that the client asks for that policy and announces
   the cameras and state the policy needs, instead of loading whatever it names;
-- every observation is checked (cameras, image dtype and shape, state names, finite values); a bad
-  one is answered with INVALID_ARGUMENT and one sentence, and the server keeps serving;
+- every observation is checked (`validation.check_observation`: every field the prediction reads);
+  a bad one is answered with INVALID_ARGUMENT and one sentence of bounded length, and the server
+  keeps serving; one that passes produces a chunk;
 - a chunk is `FrozenPolicy.sample_chunk` (the same call `qgf record` makes in process) with the critic
   and guidance config: the visual tokens come from that same forward pass (one image encoding per chunk, shared by policy and critic);
 - every chunk is logged (latency split into policy and guidance time, Q before / after guidance) to
@@ -22,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import pickle  # nosec - the protocol is lerobot's; binding is loopback-only unless --allow-remote
 import sys
 import threading
 import time
@@ -57,22 +61,27 @@ PolicyServer = _ps.PolicyServer
 from lerobot.async_inference.configs import PolicyServerConfig  # noqa: E402
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation  # noqa: E402,F401
 from lerobot.transport import services_pb2, services_pb2_grpc  # noqa: E402
-from lerobot.transport.utils import receive_bytes_in_chunks  # noqa: E402
 from lerobot.utils.feature_utils import build_dataset_frame  # noqa: E402
 
 from qgf_core.errors import QGFError  # noqa: E402
 from qgf_core.serve.chunk_log import ChunkLog  # noqa: E402
 from qgf_core.serve.configuration_serve import (  # noqa: E402
     DEFAULT_PORT,
+    MAX_OBSERVATION_BYTES,
     SERVED_METADATA,
     SERVED_POLICY,
     ServeConfig,
     check_bind_address,
     default_log_path,
 )
-from qgf_core.serve.validation import check_instructions, check_observation  # noqa: E402
+from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads, short  # noqa: E402
+from qgf_core.serve.validation import check_instructions, check_observation, check_policy_config  # noqa: E402
 
-MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # lerobot sends observations in chunks of this size or less
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # one gRPC message; lerobot streams observations in 2 MB chunks
+MAX_REFUSAL_CHARS = 600  # a refusal sentence, client text included (gRPC metadata holds 8 KB)
+_TRANSFER_BEGIN, _TRANSFER_MIDDLE, _TRANSFER_END = (
+    services_pb2.TransferState.TRANSFER_BEGIN, services_pb2.TransferState.TRANSFER_MIDDLE, services_pb2.TransferState.TRANSFER_END,
+)
 
 
 def _sync(device) -> None:
@@ -150,6 +159,7 @@ class QGFPolicyServer(PolicyServer):
         log_every: int = 10,
         say: Callable[[str], None] = print,
         critic_dir: Path | None = None,
+        max_observation_bytes: int = MAX_OBSERVATION_BYTES,
     ):
         super().__init__(PolicyServerConfig(port=DEFAULT_PORT, fps=fps, inference_latency=0.0, obs_queue_timeout=obs_queue_timeout))
         self.logger.setLevel(logging.WARNING)
@@ -172,6 +182,7 @@ class QGFPolicyServer(PolicyServer):
         self.say = say
         self._predict_lock = threading.Lock()  # one model, one noise generator: one chunk at a time
         self._served_json = json.dumps(self.served())
+        self.max_observation_bytes = int(max_observation_bytes)
 
     # ------------------------------------------------------------------ protocol
 
@@ -182,6 +193,7 @@ class QGFPolicyServer(PolicyServer):
             self.generator.seed()
 
     def _refuse(self, context, code, message: str):
+        message = short(message, MAX_REFUSAL_CHARS)
         self.logger.warning(message)
         self.chunk_log.reject(message, context.peer())
         context.abort(code, message)  # raises: gRPC answers the client with this status and sentence
@@ -211,56 +223,92 @@ class QGFPolicyServer(PolicyServer):
         ident = self.frozen.identity
         if spec in (SERVED_POLICY, ident.get("path"), ident.get("name")):
             return None
-        path = Path(str(spec)).expanduser()
-        served = Path(str(ident.get("path"))).expanduser()
-        if path.exists() and served.exists() and path.resolve() == served.resolve():
-            return None
-        if (path / "model.safetensors").is_file():
-            from qgf_core.policy import policy_identity
-
-            if policy_identity(path)["fingerprint"] == ident.get("fingerprint"):
+        try:  # a client's path: too long, a NUL byte, unreadable ... is simply not the served policy
+            path = Path(str(spec)).expanduser()
+            served = Path(str(ident.get("path"))).expanduser()
+            if path.exists() and served.exists() and path.resolve() == served.resolve():
                 return None
+            if (path / "model.safetensors").is_file():
+                from qgf_core.policy import policy_identity
+
+                if policy_identity(path)["fingerprint"] == ident.get("fingerprint"):
+                    return None
+        except (OSError, ValueError, RuntimeError):
+            pass
         guided = f" guided by critic {self.critic_dir.name}" if self.critic_dir else ""
         return (
-            f"This server serves policy {ident.get('name')!r} (fingerprint {ident.get('fingerprint')}){guided}, not {spec!r}; "
+            f"This server serves policy {ident.get('name')!r} (fingerprint {ident.get('fingerprint')}){guided}, not {short(spec)!r}; "
             f"start the robot client with --pretrained_name_or_path={ident.get('path')} (or {SERVED_POLICY})."
         )
+
+    def _check(self, what: str, check, *args) -> str | None:
+        """A validation function's sentence; a check that itself fails is still the client's payload, never UNKNOWN."""
+        try:
+            return check(*args)
+        except Exception as exc:  # noqa: BLE001
+            return f"The {what} could not be checked ({type(exc).__name__}: {short(str(exc), 120)}); send what lerobot's robot client sends."
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
         if not self.running:
             self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, "The server is resetting; call Ready before sending policy instructions.")
         try:
-            specs = pickle.loads(request.data)  # nosec
-        except Exception as exc:  # noqa: BLE001 - any unpickling failure is the client's payload
-            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The policy instructions could not be unpickled ({type(exc).__name__}).")
-        if not isinstance(specs, RemotePolicyConfig):
-            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The policy instructions are a {type(specs).__name__}, not a lerobot RemotePolicyConfig.")
+            specs = safe_loads(request.data, "policy instructions")  # never plain pickle: a payload must not run code
+        except RefusedPayload as exc:
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+        problem = self._check("policy instructions", check_policy_config, specs, self.frozen.chunk_size)
+        if problem:
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, problem)
         if specs.policy_type != "smolvla":
-            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"This server serves a SmolVLA; start the robot client with --policy_type=smolvla (got {specs.policy_type!r}).")
-        problem = self.served_policy_mismatch(specs.pretrained_name_or_path) or check_instructions(
-            specs.lerobot_features, self.frozen.camera_keys, self.frozen.state_dim, specs.rename_map
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"This server serves a SmolVLA; start the robot client with --policy_type=smolvla (got {short(specs.policy_type)!r}).")
+        rename_map = dict(getattr(specs, "rename_map", None) or {})
+        problem = self.served_policy_mismatch(specs.pretrained_name_or_path) or self._check(
+            "policy instructions", check_instructions, specs.lerobot_features, self.frozen.camera_keys, self.frozen.state_dim, rename_map
         )
         if problem:
             self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, problem)
-        if str(specs.device) != str(self.frozen.device):
-            self.logger.warning(f"The client asked for device {specs.device!r}; this server runs the policy on {self.frozen.device!r}.")
+        device = getattr(specs, "device", "cpu")
+        if str(device) != str(self.frozen.device):
+            self.logger.warning(f"The client asked for device {short(device)!r}; this server runs the policy on {self.frozen.device!r}.")
         self.lerobot_features = specs.lerobot_features
-        self.rename_map = dict(specs.rename_map or {})
-        self.actions_per_chunk = max(1, min(int(specs.actions_per_chunk), self.frozen.chunk_size))
-        self.chunk_log.event("instructions", client=context.peer(), policy=specs.pretrained_name_or_path, actions_per_chunk=self.actions_per_chunk)
+        self.rename_map = rename_map
+        self.actions_per_chunk = int(specs.actions_per_chunk)  # checked: 1 <= n <= chunk_size, refused otherwise
+        self.chunk_log.event("instructions", client=context.peer(), policy=short(specs.pretrained_name_or_path), actions_per_chunk=self.actions_per_chunk)
         return services_pb2.Empty()
 
+    def _receive_observation(self, request_iterator, context) -> bytearray:
+        """lerobot's chunked stream (TRANSFER_BEGIN / _MIDDLE / _END), capped at max_observation_bytes."""
+        buffer = bytearray()
+        for item in request_iterator:
+            if self.shutdown_event.is_set():
+                self._refuse(context, grpc.StatusCode.UNAVAILABLE, "The server was reset by a new client (Ready) or is stopping; this observation was not used, send it again.")
+            state = item.transfer_state
+            if state not in (_TRANSFER_BEGIN, _TRANSFER_MIDDLE, _TRANSFER_END):
+                self._refuse(
+                    context, grpc.StatusCode.INVALID_ARGUMENT,
+                    f"The observation stream has transfer_state {short(state)}; lerobot sends TRANSFER_BEGIN, TRANSFER_MIDDLE, then TRANSFER_END.",
+                )
+            if state == _TRANSFER_BEGIN:
+                buffer.clear()
+            if len(buffer) + len(item.data) > self.max_observation_bytes:
+                self._refuse(
+                    context, grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    f"The observation is larger than this server's limit of {self.max_observation_bytes / 2**20:g} MiB; "
+                    "send smaller camera frames (or raise ServeConfig.max_observation_bytes).",
+                )
+            buffer += item.data
+            if state == _TRANSFER_END:
+                return buffer
+        self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, "The observation stream ended before TRANSFER_END; send it with lerobot's send_bytes_in_chunks.")
+
     def SendObservations(self, request_iterator, context):  # noqa: N802
-        data = receive_bytes_in_chunks(request_iterator, None, self.shutdown_event, "[qgf serve] observation")
-        if data is None:  # shutting down or reset mid-transfer
-            return services_pb2.Empty()
         if self.lerobot_features is None:
             self._refuse(context, grpc.StatusCode.FAILED_PRECONDITION, "No policy instructions yet; send SendPolicyInstructions (the robot client does it in start()) before observations.")
+        data = self._receive_observation(request_iterator, context)
         try:
-            observation = pickle.loads(data)  # nosec
-        except Exception as exc:  # noqa: BLE001
-            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, f"The observation could not be unpickled ({type(exc).__name__}: {exc}).")
-        problem = check_observation(observation, self.lerobot_features, self.frozen.camera_keys, self.rename_map)
+            observation = safe_loads(data, "observation")  # never plain pickle: a payload must not run code
+        except RefusedPayload as exc:
+            self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+        problem = self._check("observation", check_observation, observation, self.lerobot_features, self.frozen.camera_keys, self.rename_map)
         if problem:
             self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, problem)
         self.fps_tracker.calculate_fps_metrics(observation.get_timestamp())
@@ -377,7 +425,7 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
 
         critic = load_critic(critic_dir, policy=frozen.identity, token_form=frozen.token_form, device=frozen.device)
     log_path = config.log_path or default_log_path(config.data_dir, critic_dir)
-    chunk_log = ChunkLog(log_path)
+    chunk_log = ChunkLog(log_path, warn=say)  # a disk that fills while serving: one warning, serving goes on
     servicer = QGFPolicyServer(
         frozen,
         critic,
@@ -389,6 +437,7 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
         log_every=config.log_every,
         say=say,
         critic_dir=critic_dir,
+        max_observation_bytes=config.max_observation_bytes,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.max_workers),
@@ -404,13 +453,17 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
     if port == 0:
         chunk_log.close()
         raise QGFError(f"Could not bind {target} (port in use or address not on this machine); pick another --port or --host.")
+    try:  # the first line must reach the log (a full disk, /dev/full: one sentence) before any client is served
+        chunk_log.start(
+            address=target if config.port else f"{host}:{port}",
+            policy=frozen.identity,
+            critic=str(critic_dir) if critic_dir else None,
+            guidance=config.guidance.to_dict() if critic is not None else None,
+            device=str(frozen.device),
+        )
+    except QGFError:
+        server.stop(0)
+        chunk_log.close()
+        raise
     server.start()
-    chunk_log.event(
-        "started",
-        address=target if config.port else f"{host}:{port}",
-        policy=frozen.identity,
-        critic=str(critic_dir) if critic_dir else None,
-        guidance=config.guidance.to_dict() if critic is not None else None,
-        device=str(frozen.device),
-    )
     return RunningServer(servicer, server, host, port, log_path, warning)
