@@ -60,7 +60,7 @@ def test_bind_address_policy():
     for host in ("0.0.0.0", "192.168.1.5", "robot-pc"):
         with pytest.raises(QGFError, match="allow-remote"):
             check_bind_address(host, False)
-    assert "unpickles" in check_bind_address("0.0.0.0", True)
+    assert "authentication" in check_bind_address("0.0.0.0", True) and "cannot run code" in check_bind_address("0.0.0.0", True)
 
 
 # --- lerobot's own robot client -------------------------------------------------------------------
@@ -245,7 +245,7 @@ def test_malformed_observations_are_refused_and_serving_continues(tiny_policy, c
             "no camera 'wrist'": bad(wrist=None),
             "dtype float32": bad(body=good["body"].astype(np.float32) / 255),
             "shape (32, 32, 3)": bad(body=good["body"][:32, :32]),
-            "must be finite": bad(**{"joint_3.pos": float("nan")}),
+            "must be finite": bad(**{"joint3.pos": float("nan")}),
             "lacks state values": bad(**{"gripper.pos": None}),
         }
         for message, raw in cases.items():
@@ -341,4 +341,110 @@ def test_cli_refuses_a_remote_host_before_loading_anything(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     out = subprocess.run([sys.executable, "-m", "qgf_cli.main", "serve", "--host", "0.0.0.0", "--no-critic", "--data-dir", str(tmp_path)],
                          capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
-    assert out.returncode == 2 and "--allow-remote" in out.stderr and "unpickles" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "--allow-remote" in out.stderr and "authentication" in out.stderr and "Traceback" not in out.stderr
+
+
+# --- the chunk log on a full disk -------------------------------------------------------------------
+
+
+def test_chunk_log_that_cannot_be_written_is_one_sentence_before_serving(tmp_path):
+    from qgf_core.serve.chunk_log import ChunkLog
+
+    log = ChunkLog(Path("/dev/full"))
+    with pytest.raises(QGFError, match=r"Cannot write the chunk log /dev/full \(No space left on device\)"):
+        log.start(policy={"name": "p"})
+    log.close()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(QGFError, match="Cannot open the chunk log"):
+        ChunkLog(tmp_path / "file" / "serve.jsonl")
+
+
+_DISK_FILLS = r"""
+import json, os, resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, like ENOSPC on a full disk
+from qgf_core.serve.chunk_log import ChunkLog
+path = sys.argv[1]
+warnings = []
+log = ChunkLog(path, warn=warnings.append)
+log.start(policy={"name": "p"})
+soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+resource.setrlimit(resource.RLIMIT_FSIZE, (os.path.getsize(path) + 1500, hard))
+for i in range(20):
+    log.chunk({"total_ms": 10.0 + i, "policy_ms": 8.0, "guidance_ms": 2.0, "q_unguided": 0.1, "q_guided": 0.2, "pad": "x" * 200})
+full = log.lost_lines
+resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))  # room again
+log.chunk({"total_ms": 1.0, "policy_ms": 1.0, "guidance_ms": 0.0})
+log.close()
+print(json.dumps({"chunks": log.chunks, "lost_while_full": full, "lost": log.lost_lines, "warnings": warnings, "summary": log.summary()}))
+"""
+
+
+def test_chunk_log_keeps_serving_when_the_disk_fills(tmp_path):
+    path = tmp_path / "serve.jsonl"
+    out = subprocess.run([sys.executable, "-c", _DISK_FILLS, str(path)], capture_output=True, text=True, cwd=REPO, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    result = json.loads(out.stdout)
+    assert result["chunks"] == 21  # every chunk counted (and served); only log lines were lost
+    assert 10 <= result["lost_while_full"] == result["lost"] < 20
+    assert len(result["warnings"]) == 1 and "cannot be written (File too large)" in result["warnings"][0]
+    assert f"log lines lost {result['lost']}" in result["summary"]
+    lines = path.read_text().splitlines()
+    records = []
+    for line in lines:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    assert len(lines) - len(records) <= 1  # at most the one line cut by the full disk
+    assert records[0]["event"] == "started" and records[-1]["total_ms"] == 1.0  # the line after the disk had room again
+
+
+@pytest.mark.slow
+def test_cli_serve_with_an_unwritable_log_is_one_sentence(tiny_policy_dir, tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    out = subprocess.run([sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--no-critic", "--port", "0",
+                          "--device", "cpu", "--log-file", "/dev/full"], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert "Cannot write the chunk log /dev/full (No space left on device)" in out.stderr
+
+
+@pytest.mark.slow
+def test_serve_process_keeps_serving_when_its_disk_fills(tiny_policy_dir, tiny_observation, tmp_path):
+    import resource
+
+    from qgf_core.serve.client import RemoteChunkSource
+
+    def limit_file_size():  # the log may grow to 6 KB: the "started" line fits, a few chunk lines do, the rest do not
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (6000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    log = tmp_path / "serve.jsonl"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--no-critic", "--port", "0", "--device", "cpu",
+           "--log-file", str(log), "--log-every", "0"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True, preexec_fn=limit_file_size)
+    lines = []
+    try:
+        address = None
+        deadline = time.monotonic() + 600
+        while address is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("Listening on "):
+                address = line.split()[2].rstrip(";")
+        assert address, "".join(lines)
+        with RemoteChunkSource(address) as remote:
+            for _ in range(12):
+                assert remote.next_chunk(tiny_observation, TASK).actions.shape == (50, 8)  # every chunk served
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = "".join(lines) + rest
+    assert proc.returncode == 2 and "Traceback" not in text, text
+    assert text.count("cannot be written") == 1 and "Stopped. chunks 12" in text
+    assert "of the chunk log" in rest and "could not be written (File too large); the log is incomplete." in rest

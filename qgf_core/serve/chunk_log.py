@@ -2,16 +2,24 @@
 
 A streaming log cannot be renamed into place, so each line is written whole and flushed: an
 interrupted server leaves every finished chunk's line intact.
+
+A log that cannot be opened, or whose first line (`start`) cannot be written (/dev/full, a full
+disk), is a `QGFError` before anything is served. A write that fails later (the disk fills while
+serving) never costs a served chunk: the line is counted as lost, one warning says so, the server
+keeps serving, and `lost_lines` / the summary report it at the end.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
+
+from qgf_core.errors import QGFError
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -34,15 +42,29 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _plain(value: Any) -> Any:
+    """numpy / torch scalars and arrays as JSON numbers and lists; anything else as its text (a line is never lost to a type)."""
+    if hasattr(value, "tolist"):
+        return _clean(value.tolist())
+    return str(value)
+
+
 class ChunkLog:
     """Appends one JSON line per served chunk and keeps the figures of the summary line."""
 
-    def __init__(self, path: Path | None):
+    def __init__(self, path: Path | None, warn: Callable[[str], None] | None = None):
         self.path = Path(path) if path is not None else None
         self._file = None
+        self.warn = warn or (lambda line: print(line, file=sys.stderr))
+        self.lost_lines = 0
+        self._starting = False
+        self.write_error: str | None = None  # the first failed write, e.g. "[Errno 28] No space left on device"
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "a", buffering=1)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._file = open(self.path, "a", buffering=1)
+            except OSError as exc:
+                raise QGFError(f"Cannot open the chunk log {self.path} ({exc.strerror or exc}); pass --log-file with a writable path.") from None
         self._lock = threading.Lock()
         self.started = time.perf_counter()
         self.chunks = 0
@@ -76,10 +98,47 @@ class ChunkLog:
         with self._lock:
             self._write({"event": name, "time": time.time(), **fields})
 
-    def _write(self, obj: dict) -> None:
-        if self._file is not None:
-            self._file.write(json.dumps(_clean(obj)) + "\n")
+    def start(self, **fields) -> None:
+        """The "started" line; unlike later lines, failing to write it is a QGFError (nothing is served yet)."""
+        with self._lock:
+            self._starting = True
+            try:
+                ok = self._write({"event": "started", "time": time.time(), **fields})
+            finally:
+                self._starting = False
+            if not ok:
+                raise QGFError(
+                    f"Cannot write the chunk log {self.path} ({self.write_error}); pass --log-file on a disk with free space."
+                )
+
+    def _write(self, obj: dict) -> bool:
+        """Write one line; False (counted, warned about once) when the disk refuses it."""
+        if self.path is None:
+            return True
+        line = json.dumps(_clean(obj), default=_plain) + "\n"
+        try:
+            if self._file is None:  # a failed write closed it: try again (the disk may have room now)
+                self._file = open(self.path, "a", buffering=1)
+                line = "\n" + line  # end the partial line the failed write may have left
+            self._file.write(line)
             self._file.flush()
+            return True
+        except OSError as exc:
+            self.lost_lines += 1
+            if self.write_error is None:
+                self.write_error = f"{exc.strerror or exc}"
+                if not self._starting:  # serving already: keep serving, say it once
+                    self.warn(
+                        f"Warning: the chunk log {self.path} cannot be written ({self.write_error}); serving continues "
+                        "and the lines that cannot be written are counted (see the summary)."
+                    )
+            if self._file is not None:
+                try:  # close drops what the failed write left buffered (and raises about it once more)
+                    self._file.close()
+                except OSError:
+                    pass
+                self._file = None
+            return False
 
     def summary(self, window: int | None = None) -> str:
         """E.g. "chunks 20 | 9.8 chunk/s | latency p50 41 ms p95 55 ms (policy 30, guidance 11) | Q 0.41 -> 0.58 | rejected 1"."""
@@ -103,10 +162,15 @@ class ChunkLog:
             elif qu:
                 parts.append(f"Q {sum(qu) / len(qu):.3f}")
             parts.append(f"rejected {self.rejected}")
+            if self.lost_lines:
+                parts.append(f"log lines lost {self.lost_lines} ({self.write_error})")
             return " | ".join(p for p in parts if p)
 
     def close(self) -> None:
         with self._lock:
             if self._file is not None:
-                self._file.close()
+                try:
+                    self._file.close()
+                except OSError:  # the last buffered line did not fit on the disk: counted, never a traceback
+                    self.lost_lines += 1
                 self._file = None
