@@ -76,6 +76,28 @@ def _register() -> None:
 _register()
 
 
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _interrupted() -> None:
+    """Ctrl-C: one line saying what is on disk (commands add to `errors.FINISHED_WORK`), exit 130."""
+    from rich.console import Console
+    from rich.markup import escape
+
+    from qgf_cli.errors import FINISHED_WORK
+
+    kept = "; ".join(FINISHED_WORK) or "everything written before the interrupt (the step in progress was not saved)"
+    Console(stderr=True, soft_wrap=True).print(f"[yellow]Interrupted; finished work kept: {escape(kept)}.[/yellow]", highlight=False)
+    sys.exit(130)
+
+
 def main() -> None:
     """Console entry point: known errors become one red sentence and exit code 2."""
     import os
@@ -88,11 +110,14 @@ def main() -> None:
     warnings.filterwarnings("ignore", message="Cannot enable progress bars")  # lerobot asks; the variable wins
     try:
         app()
-    except KeyboardInterrupt:
-        from rich.console import Console
-
-        Console(stderr=True).print("[yellow]Interrupted; finished work was kept.[/yellow]")
-        sys.exit(130)
+    except SystemExit as exc:
+        # typer turns Ctrl-C inside a command into a silent `Exit(130)` (inside a prompt, click's
+        # "Aborted." and exit 1): say what was kept, and exit 130 either way.
+        if exc.code in (1, 130) and _caused_by_interrupt(exc):
+            _interrupted()
+        raise
+    except KeyboardInterrupt:  # outside typer's handling (e.g. while the command was being set up)
+        _interrupted()
     except Exception as exc:  # noqa: BLE001 - the one place that turns errors into messages
         from qgf_cli.errors import friendly_message
 
