@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from qgf_core.sim.configuration_sim import TASK, SimConfig
-from qgf_core.sim.rendering import select_backend
+from qgf_core.sim.rendering import make_renderer, select_backend
 
 select_backend()  # must run before mujoco is imported anywhere in this process
 
@@ -45,7 +45,7 @@ def _make_renderer(model, size: int):
     import os
 
     try:
-        return mujoco.Renderer(model, height=size, width=size)
+        return make_renderer(model, height=size, width=size)  # renders from whichever thread steps the env
     except Exception as exc:  # noqa: BLE001 - GL platform errors come in several types
         from qgf_core.errors import QGFError
 

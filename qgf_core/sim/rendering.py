@@ -6,13 +6,20 @@ cannot render without a display. So every module of qgf_core.sim that imports mu
 preferred; OSMesa is the fallback. A backend is probed in a short subprocess because a failed GL
 platform cannot be swapped out inside the process that imported it; the choice is written to
 `MUJOCO_GL`, so worker processes inherit it without probing again.
+
+`make_renderer` gives a `mujoco.Renderer` that renders from whichever thread calls it (lerobot's
+async robot client steps the robot from its control thread, not the thread that built it): an
+EGL context can be current in only one thread, so it is released after building and after every
+frame, and the next frame makes it current in its own thread.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
+import threading
 import time
 
 BACKENDS = ("egl", "osmesa")
@@ -47,6 +54,48 @@ def select_backend() -> str:
     return chosen
 
 
+def _release_current_context() -> None:
+    """Unbind this thread's GL context so another thread can make it current (EGL: else EGL_BAD_ACCESS)."""
+    if os.environ.get("MUJOCO_GL", "").lower() != "egl":
+        return  # OSMesa binds a context per call from any thread; GLFW windows stay where they are
+    from mujoco import egl
+    from OpenGL import EGL
+
+    if egl.EGL_DISPLAY is not None:
+        EGL.eglMakeCurrent(egl.EGL_DISPLAY, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+
+
+@functools.lru_cache(maxsize=1)
+def _portable_renderer_class():
+    import mujoco
+
+    class PortableRenderer(mujoco.Renderer):
+        """`mujoco.Renderer` whose GL context is not left current in any thread between frames."""
+
+        def __init__(self, *args, **kwargs):
+            self._thread_lock = threading.Lock()  # one frame at a time, from whichever thread
+            super().__init__(*args, **kwargs)
+            _release_current_context()
+
+        def render(self, *args, **kwargs):
+            with self._thread_lock:
+                try:
+                    return super().render(*args, **kwargs)
+                finally:
+                    _release_current_context()
+
+        def close(self) -> None:
+            with self._thread_lock:
+                super().close()  # binds the context in this thread only while freeing it
+
+    return PortableRenderer
+
+
+def make_renderer(model, height: int, width: int):
+    """A `mujoco.Renderer` for `model` that may render from any thread (see the module docstring)."""
+    return _portable_renderer_class()(model, height=height, width=width)
+
+
 def _gl_renderer_name() -> str:
     """GL_RENDERER of the current context, e.g. "llvmpipe (LLVM 15.0.6, 256 bits)" on a CPU machine."""
     try:
@@ -75,7 +124,12 @@ def check_rendering(size: int = 64) -> dict:
             for _ in range(frames // 2):
                 env.render_cameras()
             ms = (time.perf_counter() - start) / frames * 1000
-            gl = _gl_renderer_name()
+            context = getattr(getattr(env, "_renderer", None), "_gl_context", None)
+            if context is not None and hasattr(context, "as_current"):
+                with context.as_current():  # released after every frame: bind it to ask for its name
+                    gl = _gl_renderer_name()
+            else:
+                gl = _gl_renderer_name()
         finally:
             env.close()
         images = obs["pixels"]
