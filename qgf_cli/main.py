@@ -32,6 +32,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("extract", "extract", "command"),
     ("train", "train", "command"),
     ("serve", "serve", "command"),
+    ("export", "export", "command"),
     ("report", "report", "command"),
     ("demo", "demo", "command"),
     ("doctor", "doctor", "command"),

@@ -1,8 +1,9 @@
 """The simulator as a lerobot `EnvConfig` ("qgf_bottle_box"), so lerobot's own scripts can use it.
 
-Importing this module registers the config with lerobot's draccus choice registry, e.g.
-`lerobot-eval --env.type=qgf_bottle_box ...` after `import qgf_core.sim.lerobot_env` (lerobot loads
-`lerobot_env_*`-style plugins only by package name, so a script has to import this module first).
+Importing this module registers the config with lerobot's draccus choice registry. The installed
+plugin distribution `lerobot_env_qgf_bottle_box` (plugins/) imports it, and lerobot's scripts import
+installed `lerobot_env_*` distributions at start, so `lerobot-eval --env.type=qgf_bottle_box ...` works
+as it is.
 `make_env(cfg, n_envs)` then builds `gym.make("qgf/BottleToBox-v0", config=SimConfig(...))` vectors.
 """
 
