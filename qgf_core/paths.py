@@ -68,12 +68,33 @@ def newest_critic(root: str | os.PathLike | None = None) -> Path:
     return found[-1].parent
 
 
-def resolve_critic(spec: str | None, root: str | os.PathLike | None = None) -> Path | None:
-    """`None` -> None; `latest` -> newest critic; anything else -> that directory (must exist)."""
+SHIPPED_CRITIC = "shipped"
+"""`--critic shipped`: the critic that ships with the package for the shipped base policy (see docs/results.md)."""
+
+
+def shipped_critic_dir() -> Path:
+    """qgf_core/assets/critic: trained by scripts/campaign.sh on the built-in simulator (provenance.json says how)."""
+    return Path(__file__).resolve().parent / "assets" / "critic"
+
+
+def resolve_critic(spec: str | None, root: str | os.PathLike | None = None, *, say=None) -> Path | None:
+    """`None` -> None; `latest` -> newest finished critic under data/critics/ (the shipped critic when there
+    is none yet, said through `say`); `shipped` -> the shipped critic; anything else -> that directory."""
     if spec is None:
         return None
+    if spec == SHIPPED_CRITIC:
+        if not (shipped_critic_dir() / "config.json").exists():
+            raise QGFError(f"This install has no shipped critic ({shipped_critic_dir()}); train one with `qgf train`.")
+        return shipped_critic_dir()
     if spec == "latest":
-        return newest_critic(root)
+        try:
+            return newest_critic(root)
+        except QGFError:
+            if not (shipped_critic_dir() / "config.json").exists():
+                raise
+            if say is not None:
+                say(f"No critic under {critics_dir(root)}/ yet; using the shipped critic ({shipped_critic_dir()}).")
+            return shipped_critic_dir()
     path = Path(spec)
     if not (path / "config.json").exists():
         raise QGFError(f"Critic directory {path} has no config.json; pass a directory written by `qgf train`.")

@@ -29,6 +29,8 @@ class DemoPlan:
     critic_layers: int | None = None  # critic depth override (None: the paper's 3)
     critic_seed: int = 0  # seeds of the critic's rollouts start here
     eval_seed: int = 100_000  # evaluation seeds start here: never used for the critic's data
+    workers: int = 2  # recording processes (one per core); episodes stay seeded and in order
+    shipped_critic: bool = True  # also evaluate the critic shipped with the package on the same seeds
 
 
 QUICK = DemoPlan(critic_episodes=16, eval_episodes=8, distractor_episodes=0, epochs=4, timeout_s=40.0, betas=(2.0,))
@@ -63,6 +65,13 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
             steps.append(["record", "--episodes", str(plan.distractor_episodes), "--name", name, "--condition", cond,
                           "--distractor", "--seed", str(plan.eval_seed + 50_000), *t, *d, *extra_record,
                           *(["--critic", "latest", "--beta", "2"] if guided else [])])
+    from qgf_core.paths import shipped_critic_dir
+
+    # The shipped critic belongs to the shipped policy: evaluated only when the demo runs that policy.
+    if plan.shipped_critic and "--policy" not in extra_record and (shipped_critic_dir() / "config.json").exists():
+        names.append("eval-shipped-critic")
+        steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", "eval-shipped-critic", "--condition",
+                      "shipped-critic", "--critic", "shipped", "--seed", str(plan.eval_seed), *t, *d, *extra_record])
     steps.append(["report", *[str(root / "raw" / n) for n in names], "--baseline", "baseline", *d])
     return steps
 
@@ -77,6 +86,7 @@ def command(
     critic_dim_model: Annotated[Optional[int], typer.Option("--critic-dim-model", help="Override: critic width (the paper's is 256).", show_default=False)] = None,
     critic_layers: Annotated[Optional[int], typer.Option("--critic-layers", help="Override: critic Transformer layers (the paper's is 3).", show_default=False)] = None,
     policy: Annotated[Optional[str], typer.Option("--policy", help="Policy checkpoint (default: the shipped simulator policy).", show_default=False)] = None,
+    workers: Annotated[int, typer.Option("--workers", min=1, help="Recording processes (one per core).")] = 2,
     fresh: Annotated[bool, typer.Option("--fresh", help="Delete the data directory first (otherwise it must not exist).")] = False,
 ) -> None:
     """Run the whole lifecycle on the built-in simulator: record, align, extract, train, evaluate, report.
@@ -97,14 +107,14 @@ def command(
     console = Console()
     plan = FULL if full else QUICK
     overrides = {k: v for k, v in dict(critic_episodes=critic_episodes, eval_episodes=eval_episodes, epochs=epochs, timeout_s=timeout_s,
-                                            critic_dim_model=critic_dim_model, critic_layers=critic_layers).items() if v is not None}
+                                            critic_dim_model=critic_dim_model, critic_layers=critic_layers, workers=workers).items() if v is not None}
     plan = dataclasses.replace(plan, **overrides)
     if data_dir.exists() and any(data_dir.iterdir()):
         if not fresh:
             raise QGFError(f"{data_dir} is not empty; pass --fresh to start over or --data-dir for a new one.")
         shutil.rmtree(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
-    extra = ["--policy", policy] if policy else []
+    extra = (["--policy", policy] if policy else []) + ["--workers", str(plan.workers)]
     steps = steps_for(plan, data_dir, extra)
     t_start = time.time()
     for i, args in enumerate(steps, 1):
@@ -117,3 +127,9 @@ def command(
         console.print(f"[dim]step {i} took {time.time() - t0:.0f} s[/dim]")
     console.rule()
     console.print(f"[green]Demo finished in {time.time() - t_start:.0f} s.[/green] Everything is under {data_dir}/.")
+    console.print(
+        f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
+        "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
+        "result (200-episode paired conditions, seeds, commands, machine) is in docs/results.md; "
+        "scripts/campaign.sh reruns it."
+    )

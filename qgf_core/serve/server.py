@@ -399,6 +399,11 @@ def _policy_spec(config: ServeConfig, critic_dir: Path | None) -> str | None:
     ident = read_critic_config(critic_dir).get("policy") or {}
     path = ident.get("path")
     if not path or not Path(path).expanduser().exists():
+        from qgf_core.policy.loading import fingerprint, shipped_policy_dir
+
+        shipped = shipped_policy_dir() / "model.safetensors"
+        if shipped.exists() and ident.get("fingerprint") == fingerprint(shipped):
+            return None  # a critic of the shipped base policy (e.g. the shipped critic): load it from the package
         raise QGFError(
             f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
             "pass --policy with that checkpoint directory (its fingerprint is checked)."
