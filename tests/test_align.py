@@ -137,6 +137,17 @@ def test_split_function_reproducible_stratified_and_seed_dependent():
         split_episodes(plans(), 40, 0)
 
 
+def test_repeated_scenes_stay_on_one_side_of_the_split():
+    from qgf_core.chunks.align import EpisodePlan, split_episodes
+
+    # 40 episodes, 4 per scene (scene seed = e // 4), as `qgf record --scene-repeats 4` makes them
+    plans = [EpisodePlan(Path("d"), e, "success" if e % 3 else "failure", 10, np.arange(1), "sampler", scene=e // 4) for e in range(40)]
+    split_episodes(plans, 8, 0)
+    for scene in range(10):
+        assert len({p.split for p in plans if p.scene == scene}) == 1, scene
+    assert sum(p.split == VAL for p in plans) == 8
+
+
 def test_table_one(store):
     t = store.table
     assert (t.episodes, t.successes, t.failures, t.timeouts) == (4, 2, 2, 1)

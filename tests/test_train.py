@@ -312,3 +312,14 @@ def test_auroc_matches_its_definition():
     # within phases: phase 0 perfectly ranked, phase 1 inverted -> weighted 0.5
     value, counted = matched_phase_auroc(np.array([1.0, 0.0, 0.0, 1.0]), np.array([True, False, True, False]), np.array([0, 0, 1, 1]))
     assert value == pytest.approx(0.5) and counted == 4
+
+
+def test_same_observation_ranking_counts_only_mixed_groups():
+    from qgf_core.critic.quality import same_observation_ranking
+
+    q = np.array([0.9, 0.2, 0.5, 0.7, 0.1, 0.3])
+    success = np.array([True, False, False, True, True, True])
+    keys = [b"a", b"a", b"a", b"b", b"b", b"c"]  # a: mixed (1 success, 2 failures); b: all success; c: alone
+    out = same_observation_ranking(q, success, keys)
+    assert out["same_obs_groups"] == 1 and out["same_obs_pairs"] == 2 and out["same_obs_rank_accuracy"] == 1.0
+    assert out["same_obs_pick_success"] == 1.0 and out["same_obs_random_success"] == pytest.approx(1 / 3)

@@ -44,6 +44,21 @@ class EpisodePlan:
     chunk_frames: np.ndarray  # frame indices (inside the episode) where a chunk was produced
     chunk_source: str  # SOURCE_SAMPLER or SOURCE_REBUILT
     split: int = TRAIN  # TRAIN or VAL, set by split_episodes
+    scene: int | None = None  # scene seed when the session repeated scenes (--scene-repeats): one scene, one side of the split
+
+
+def _scene_seeds(root: Path) -> dict[int, int]:
+    """episode -> scene seed, for sessions recorded with --scene-repeats > 1 (else empty)."""
+    import json
+
+    path = Path(root) / "qgf_session.json"
+    try:
+        session = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if int((session.get("extra") or {}).get("scene_repeats", 1) or 1) <= 1:
+        return {}
+    return {int(e["episode_index"]): int(e["seed"]) for e in session.get("episodes", []) if e.get("seed") is not None}
 
 
 @dataclass
@@ -126,6 +141,7 @@ def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unla
     produced_col = np.asarray(ds.hf_dataset.with_format("numpy")["chunk.produced"]).reshape(-1) if sampler else None
     unlabelled = []
     plans = []
+    scenes = _scene_seeds(root)
     for ep in range(ds.meta.total_episodes):
         label = labels.get(ep)
         if label is None:
@@ -137,7 +153,8 @@ def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unla
             chunk_frames = np.flatnonzero(produced_col[start:stop] > 0.5)
         else:
             chunk_frames = np.arange(0, length, replan_every)
-        plans.append(EpisodePlan(root, ep, label.outcome, length, chunk_frames, SOURCE_SAMPLER if sampler else SOURCE_REBUILT))
+        plans.append(EpisodePlan(root, ep, label.outcome, length, chunk_frames, SOURCE_SAMPLER if sampler else SOURCE_REBUILT,
+                                 scene=scenes.get(ep)))
     if unlabelled:
         listed = ", ".join(map(str, unlabelled[:10])) + (" ..." if len(unlabelled) > 10 else "")
         if not skip_unlabelled:
@@ -149,7 +166,8 @@ def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unla
 
 
 def split_episodes(plans: list[EpisodePlan], val_episodes: int | None, seed: int) -> None:
-    """Episode-level split, reproducible from `seed`, stratified by success so validation sees both outcomes.
+    """Episode-level split, reproducible from `seed`, stratified by success so validation sees both outcomes;
+    episodes of one repeated scene always stay together.
 
     Default: 10% of the episodes (at least 1) go to validation. Sets `plan.split` in place.
     """
@@ -169,6 +187,20 @@ def split_episodes(plans: list[EpisodePlan], val_episodes: int | None, seed: int
     n_val_other = min(n_val - n_val_success, len(other))
     n_val_success = n_val - n_val_other  # when one group is too small, the other makes up the rest
     chosen = set(rng.permutation(success)[:n_val_success].tolist()) | set(rng.permutation(other)[:n_val_other].tolist())
+    if any(p.scene is not None for p in plans):
+        # Repeated scenes start from the very same observation: a scene goes wholly to one side, or
+        # validation would score first chunks the critic saw in training. Whole scenes are drawn in a
+        # seeded order until the validation episodes are reached (no outcome stratification then).
+        groups: dict[tuple, list[int]] = {}
+        for i in order:
+            key = (plans[i].dataset.name, plans[i].scene) if plans[i].scene is not None else (plans[i].dataset.name, "episode", plans[i].episode_index)
+            groups.setdefault(key, []).append(i)
+        keys = sorted(groups, key=str)
+        chosen = set()
+        for k in rng.permutation(len(keys)).tolist():
+            if len(chosen) >= n_val:
+                break
+            chosen.update(groups[keys[k]])
     for i, plan in enumerate(plans):
         plan.split = VAL if i in chosen else TRAIN
 

@@ -51,6 +51,40 @@ def matched_phase_auroc(scores: np.ndarray, positive: np.ndarray, phase: np.ndar
     return (total / weight if weight else float("nan")), weight
 
 
+def same_observation_ranking(q: np.ndarray, success: np.ndarray, keys: list[bytes]) -> dict:
+    """How Q ranks different chunks taken from the very same observation (repeated scenes start from one).
+
+    Over groups of chunks with an identical observation whose episodes had both outcomes: the fraction
+    of (success, failure) pairs Q orders correctly (ties half), and the success of the critic's pick
+    per group beside the group's mean success (what a random pick gets) and its best (the oracle).
+    """
+    groups: dict[bytes, list[int]] = {}
+    for i, key in enumerate(keys):
+        groups.setdefault(key, []).append(i)
+    right, pairs, pick, mean, groups_used = 0.0, 0, [], [], 0
+    for rows in groups.values():
+        if len(rows) < 2:
+            continue
+        rows = np.asarray(rows)
+        s, qs = success[rows], q[rows]
+        if s.all() or not s.any():
+            continue
+        groups_used += 1
+        for a in qs[s]:
+            for b in qs[~s]:
+                right += 1.0 if a > b else 0.5 if a == b else 0.0
+                pairs += 1
+        pick.append(float(s[np.argmax(qs)]))
+        mean.append(float(s.mean()))
+    return {
+        "same_obs_groups": groups_used,
+        "same_obs_pairs": pairs,
+        "same_obs_rank_accuracy": right / pairs if pairs else float("nan"),
+        "same_obs_pick_success": float(np.mean(pick)) if pick else float("nan"),
+        "same_obs_random_success": float(np.mean(mean)) if mean else float("nan"),
+    }
+
+
 def _q_values(critic, view, device: str, batch_size: int = 512) -> np.ndarray:
     import torch
 
@@ -142,6 +176,10 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
         **{f"q_{name}": float(q[outcome == name].mean()) for name in ("success", "failure", "timeout") if (outcome == name).any()},
         "q_return_mse": float(np.mean((q - view.returns) ** 2)),
     }
+    # Chunks from identical observations (the first chunk of a repeated scene): does Q rank the actions?
+    b = view.__getitems__(list(range(len(view))))
+    keys = [s_.numpy().tobytes() + z.numpy().astype(np.float16).tobytes() for s_, z in zip(b["state"], b["tokens"])]
+    figures.update(same_observation_ranking(q, success, keys))
     if policy is not None:
         rng = np.random.default_rng(seed)
         frames = np.unique(d.frame)
