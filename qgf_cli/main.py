@@ -34,6 +34,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("serve", "serve", "command"),
     ("export", "export", "command"),
     ("report", "report", "command"),
+    ("probe", "probe", "command"),
+    ("critics", "critics", "command"),
     ("demo", "demo", "command"),
     ("doctor", "doctor", "command"),
     ("sim", "sim", "group"),
