@@ -58,11 +58,11 @@ def command(
     value model) and resumable state under <data-dir>/runs/NAME/. `--critic latest` only picks a critic
     once its training has finished. Several GPUs: `accelerate launch -m qgf_cli train ...`.
 
-    Example: qgf train --name bottle                      (the sim preset: MLP critic, 6000 steps)
+    Example: qgf train --name bottle                      (the sim preset: MLP critic, MC target, 3000 steps)
 
     Example: qgf train --preset paper --name paper-critic  (the paper's Transformer, 20 epochs, TD selection)
 
-    Example: qgf train --target mc --steps 3000 --members 3 --name mc3
+    Example: qgf train --target iql --steps 6000 --members 3 --name iql3
     """
     from dataclasses import replace
 

@@ -4,12 +4,15 @@ Plain dataclasses (no torch), so `config.json` can be written and read without h
 `PRESETS` holds named configurations: "paper" is the paper's ("Visual Critic and IQL Training")
 exactly; "sim" is the default, chosen by measurement on the built-in simulator (docs/results.md):
 
-| field        | paper              | sim (default)         | why it differs                                   |
-|--------------|--------------------|-----------------------|--------------------------------------------------|
-| architecture | Transformer 3x256  | MLP 2x256 on pooled z | ~30x more examples/s on a CPU; tiny 32x64 tokens   |
-| head init    | random (offset)    | zero (Q0 = 0)         | a random head starts every Q at a shared offset   |
-| budget       | 20 epochs          | 6000 optimizer steps  | an offset / reward signal needs steps, not epochs |
-| selection    | val TD loss        | val return loss       | TD loss is nearly blind to a shared offset        |
+| field        | paper              | sim (default)           | why it differs (measured: docs/results.md)          |
+|--------------|--------------------|-------------------------|-----------------------------------------------------|
+| architecture | Transformer 3x256  | MLP 2x256, z per token  | 300-1000 examples/s on 2 CPU cores vs ~56 for 2x128  |
+|              |                    | projected to 16         | Transformer; tiny 32x64 tokens                       |
+| head init    | random (offset)    | zero (Q0 = 0)           | a random head starts every Q at a shared offset      |
+| target       | IQL (bootstrapped) | Monte-Carlo return      | same data: calibration 0.0001 vs 0.022 on terminal  |
+|              |                    |                         | failures, 1.7x the action spread, same AUROC         |
+| budget       | 20 epochs          | 3000 steps of 64        | an offset / reward signal needs steps, not epochs    |
+| selection    | val TD loss        | val return loss         | TD loss is nearly blind to a shared offset           |
 """
 
 from __future__ import annotations
@@ -100,7 +103,7 @@ PRESETS: dict[str, tuple[CriticConfig, IQLConfig]] = {
     # Chosen by measurement on the built-in simulator (see the module docstring and docs/results.md).
     "sim": (
         CriticConfig(arch="mlp", dim_model=256, n_layers=2, dropout=0.1, zero_init_head=True),
-        IQLConfig(steps=6000, batch_size=64, target="iql", select_by="return"),
+        IQLConfig(steps=3000, batch_size=64, target="mc", select_by="return"),
     ),
 }
 DEFAULT_PRESET = "sim"
