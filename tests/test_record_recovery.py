@@ -13,6 +13,7 @@ tests/test_kill_record.py.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -388,9 +389,59 @@ def test_disk_full_while_saving_keeps_earlier_episodes(rec):
             sys.exit(3)
         print("saved")
     """)
-    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=1200)  # 20 s of CPU; minutes on a loaded machine
     assert run.returncode == 3, run.stdout + run.stderr
     message = run.stdout.strip().removeprefix("QGFError: ")
     assert "\n" not in message and "Could not save episode 3" in message and "--resume" in message
     assert "Traceback" not in run.stderr
     assert_intact(rec)
+
+
+def test_disk_that_fills_while_recording_stops_with_one_sentence(tmp_path):
+    """A real full disk (a 300 KB tmpfs; needs root to mount it, skipped otherwise): recording stops at
+    the first failed write with one sentence, and every episode saved before stays readable."""
+    from qgf_core.errors import QGFError
+    from qgf_core.rollouts.dataset import RolloutWriter
+    from qgf_core.rollouts.recovery import check_consistency, recover_recording, release_lock
+    from qgf_core.rollouts.session import write_session
+
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mount)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("needs permission to mount a small tmpfs")
+    try:
+        root = mount / "base"
+        writer = RolloutWriter(root, features())
+        session = session_for(0)
+        write_session(root, session)
+        rng = np.random.default_rng(0)
+        with pytest.raises(QGFError) as err:
+            for e in range(100):
+                for i in range(10):
+                    f = frame(e, i)
+                    f["observation.images.body"] = rng.integers(0, 256, (HW, HW, 3), dtype=np.uint8)  # incompressible
+                    writer.add_frame(f)
+                from qgf_core.rollouts.labels import set_label
+                from qgf_core.rollouts.session import EpisodeRecord
+
+                assert writer.save_episode() == e
+                set_label(root, e, "timeout", "simulator")
+                session.episodes.append(EpisodeRecord(episode_index=e, seed=5 + e, sim_outcome="timeout", steps=10))
+                write_session(root, session)
+        writer.discard_episode()  # what the recorder does with the episode in progress
+        message = str(err.value)
+        assert "no space is left on the disk" in message and "--resume" in message and "\n" not in message
+        finished = len(session.episodes)
+        assert finished >= 1
+        release_lock(root)
+        recover_recording(root)  # a failure in the label / session write leaves one saved, unreported episode
+        check = check_consistency(root)
+        assert check.ok and check.episodes == finished, check.problems
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        ds = LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
+        assert ds.num_episodes == finished and len(ds) == 10 * finished
+        assert float(ds[len(ds) - 1]["observation.state"][0]) == 100 * (finished - 1) + 9
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)

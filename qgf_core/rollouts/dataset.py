@@ -18,9 +18,12 @@ still writing, and keeps a backup of info.json as of the last complete episode.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import logging
 import shutil
 import sys
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -157,6 +160,37 @@ def check_same_features(root: Path, existing: dict, wanted: dict) -> None:
         raise QGFError(f"{root} has features {extra} this run would not record; record into a new --name.")
 
 
+class _ImageWriteErrors(logging.Handler):
+    """lerobot's `write_image` logs a failed camera-image write and carries on (the episode then fails
+    later, at save, with a PIL traceback about a truncated PNG); this keeps those messages so the
+    writer can stop at the first one with a sentence."""
+
+    def __init__(self):
+        super().__init__(logging.ERROR)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+IMAGE_WRITER_LOGGER = "lerobot.datasets.image_writer"
+_NO_SPACE_WORDS = ("No space left", "Disk quota exceeded", "File too large", "[Errno 28]", "[Errno 122]", "[Errno 27]")
+
+
+def _disk_full(root: Path, margin: int = 64 * 1024) -> bool:
+    try:
+        return shutil.disk_usage(root).free < margin
+    except OSError:
+        return False
+
+
+def _let_go(root: Path, handler: logging.Handler) -> None:
+    from qgf_core.rollouts.recovery import release_lock
+
+    release_lock(root)
+    logging.getLogger(IMAGE_WRITER_LOGGER).removeHandler(handler)
+
+
 def _is_default_feature(key: str) -> bool:
     return key in ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -180,6 +214,11 @@ class RolloutWriter:
         self.features = features
         self._dataset: LeRobotDataset | None = None
         self._zeros_chunk = np.zeros(features["chunk.actions"]["shape"], dtype=np.float32)
+        self._image_errors = _ImageWriteErrors()
+        logging.getLogger(IMAGE_WRITER_LOGGER).addHandler(self._image_errors)
+        # The recording lock (taken below, or already by `qgf record`) goes when the writer does, so a
+        # process that recorded in-process (tests, notebooks) does not keep the directory locked.
+        weakref.finalize(self, _let_go, self.root, self._image_errors)
         use_videos = any(spec["dtype"] == "video" for spec in features.values())
         if resume:
             report = recovery.recover_recording(self.root, keep_lock=True)
@@ -235,12 +274,20 @@ class RolloutWriter:
 
         if frame.get("chunk.actions") is None:
             frame = {**frame, "chunk.actions": self._zeros_chunk}
+        dataset = self._open()
+        doing = f"record episode {dataset.meta.total_episodes}"
         try:
-            self._open().add_frame(frame)  # writes each camera image to a temporary PNG
+            dataset.add_frame(frame)  # writes each camera image to a temporary PNG
         except OSError as exc:
             if recovery.is_no_space(exc):
-                raise recovery.no_space_error(self.root, exc, "record the episode") from None
+                raise recovery.no_space_error(self.root, exc, doing) from None
             raise
+        if self._image_errors.messages:
+            message = self._image_errors.messages[-1]
+            self._image_errors.messages.clear()
+            if any(word in message for word in _NO_SPACE_WORDS) or _disk_full(self.root):
+                raise recovery.no_space_error(self.root, OSError(errno.ENOSPC, "No space left on device"), doing) from None
+            raise QGFError(f"lerobot could not write a camera image of this episode ({message}); every episode saved before is kept.")
 
     def save_episode(self) -> int:
         """Write the buffered episode and finalize the files; returns its episode index.
@@ -258,9 +305,12 @@ class RolloutWriter:
         try:
             dataset.save_episode()
             dataset.finalize()
-        except OSError as exc:
-            if not recovery.is_no_space(exc):
+        except OSError as exc:  # PIL's UnidentifiedImageError (a truncated frame) is an OSError too
+            full = recovery.is_no_space(exc) or _disk_full(self.root)
+            if not full:
                 raise
+            if not recovery.is_no_space(exc):
+                exc = OSError(errno.ENOSPC, "No space left on device")
             self._abandon(dataset)
             with contextlib.suppress(Exception):  # the next open repairs whatever this could not
                 recovery.recover_recording(self.root, keep_lock=True)
@@ -303,10 +353,8 @@ class RolloutWriter:
         self._remove_unsaved_frames()
 
     def close(self) -> None:
-        from qgf_core.rollouts.recovery import release_lock
-
         self.discard_episode()
-        release_lock(self.root)
+        _let_go(self.root, self._image_errors)
 
 
 def open_dataset(root: Path, **kwargs):
