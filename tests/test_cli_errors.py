@@ -67,12 +67,12 @@ def test_ctrl_c_says_what_was_kept_and_exits_130(tmp_path):
     seen = ""
     try:
         deadline = time.monotonic() + 900
-        while "epoch 1:" not in seen and time.monotonic() < deadline:  # training is under way
+        while "L_Q" not in seen and time.monotonic() < deadline:  # training is under way (a step or epoch line)
             line = proc.stdout.readline()
             if not line:
                 break
             seen += line
-        assert "epoch 1:" in seen, seen[-3000:]
+        assert "L_Q" in seen, seen[-3000:]
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=300)
     finally:
