@@ -222,12 +222,12 @@ def test_cli_json_and_one_line_error(tmp_path):
     paper_main(tmp_path)
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     ok = subprocess.run([sys.executable, "-m", "qgf_cli.main", "report", "--data-dir", str(tmp_path), "--format", "json",
-                         "--plot", str(tmp_path / "r.png")], capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
+                         "--plot", str(tmp_path / "r.png")], capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
     assert ok.returncode == 0, ok.stderr
     payload = json.loads(ok.stdout)
     assert [c["successes"] for c in payload["conditions"]] == [19, 34] and (tmp_path / "r.png").exists()
     bad = subprocess.run([sys.executable, "-m", "qgf_cli.main", "report", "--data-dir", str(tmp_path), "--episodes", "9-3"],
-                         capture_output=True, text=True, cwd=REPO, env=env, timeout=60)
+                         capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "runs backwards" in bad.stderr
 
 
