@@ -222,8 +222,9 @@ def table_renderables(report: Report) -> list:
     rows = report_rows(report)
     widest = max((len(r["text"]["condition"]) for r in rows), default=9)
     for key, header in COLUMNS:
-        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key != "condition",
-                         min_width=min(widest, 32) if key == "condition" else None)
+        # The condition never shrinks (rich squeezed it to nothing on narrow consoles); the figures wrap instead.
+        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key == "condition",
+                         min_width=min(widest, 32) if key == "condition" else None, overflow="fold")
     for r in rows:
         table.add_row(*(r["text"][k] for k, _ in COLUMNS), style="bold" if r["is_baseline"] else None)
     return [table, *(Text(n, style="yellow" if n.startswith(("Unlabelled", "No ", "Condition")) else "dim") for n in report_notes(report))]
