@@ -329,6 +329,21 @@ def test_a_live_recording_is_never_touched(rec):
     assert [i for i, _ in report.dropped] == [2]
 
 
+def test_a_lock_this_process_holds_is_kept_by_a_read(rec):
+    """`qgf record` holds the lock; a read in the same process (open_dataset) must not release it."""
+    from qgf_core.rollouts.dataset import open_dataset
+    from qgf_core.rollouts.recovery import acquire_lock, holds_lock, is_busy, release_lock
+
+    assert acquire_lock(rec) and holds_lock(rec)
+    assert open_dataset(rec).num_episodes == 3
+    assert holds_lock(rec)
+    probe = subprocess.run([sys.executable, "-c", f"from qgf_core.rollouts.recovery import is_busy; print(is_busy({str(rec)!r}))"],
+                           capture_output=True, text=True, timeout=600)
+    assert probe.stdout.strip() == "True", probe.stderr  # another process sees the recording as live
+    release_lock(rec)
+    assert not holds_lock(rec) and not is_busy(rec)
+
+
 def qgf(*args):
     from qgf_cli.main import app
 

@@ -112,6 +112,16 @@ def acquire_lock(root: Path) -> bool:
     return True
 
 
+def holds_lock(root: Path) -> bool:
+    """True when this process holds the recording lock of `root` (on the directory that is there now)."""
+    root = Path(root)
+    held = _HELD.get(str(root.resolve()))
+    try:
+        return held is not None and held[1] == os.stat(root).st_ino
+    except FileNotFoundError:
+        return False
+
+
 def release_lock(root: Path) -> None:
     held = _HELD.pop(str(Path(root).resolve()), None)
     if held is not None:
@@ -121,7 +131,7 @@ def release_lock(root: Path) -> None:
 def is_busy(root: Path) -> bool:
     """True when another process is recording into `root` right now."""
     root = Path(root)
-    if not root.is_dir() or str(root.resolve()) in _HELD:
+    if not root.is_dir() or holds_lock(root):
         return False
     if not acquire_lock(root):
         return True
@@ -407,13 +417,14 @@ def recover_recording(root: Path, *, keep_lock: bool = False, clear_if_empty: bo
     report = RecoveryReport(root=root)
     if not root.is_dir():
         return report
+    held_before = holds_lock(root)
     if not acquire_lock(root):
         report.busy = True
         return report
     try:
         _recover_locked(root, report, clear_if_empty)
     finally:
-        if not keep_lock or report.fresh:
+        if report.fresh or not (keep_lock or held_before):  # never drop a lock this process held already
             release_lock(root)
     return report
 
