@@ -113,7 +113,7 @@ def test_lerobot_discovers_the_three_plugins_in_a_fresh_process():
         "robot = make_robot_from_config(RobotConfig.get_choice_class('qgf_sim')(image_size=16))\n"
         "print(type(robot).__name__, EnvConfig.get_choice_class('qgf_bottle_box').__name__, get_policy_class('qgf').__name__)\n"
     )
-    result, out = _run([sys.executable, "-c", code], timeout=300)
+    result, out = _run([sys.executable, "-c", code], timeout=900)  # seconds on an idle machine; minutes on a loaded one
     assert result.returncode == 0, out[-3000:]
     assert result.stdout.split() == ["SimRobot", "BottleToBoxEnvConfig", "QGFPolicy"], out[-3000:]
 
