@@ -415,9 +415,9 @@ def test_serve_process_keeps_serving_when_its_disk_fills(tiny_policy_dir, tiny_o
 
     from qgf_core.serve.client import RemoteChunkSource
 
-    def limit_file_size():  # the log may grow to 6 KB: the "started" line fits, a few chunk lines do, the rest do not
+    def limit_file_size():  # files may grow to 2.5 KB: the "started" line (~300 B) and ~5 chunk lines (~350 B) fit, 7 do not
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (6000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2500, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 
     log = tmp_path / "serve.jsonl"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}

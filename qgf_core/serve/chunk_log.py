@@ -129,8 +129,8 @@ class ChunkLog:
                 self.write_error = f"{exc.strerror or exc}"
                 if not self._starting:  # serving already: keep serving, say it once
                     self.warn(
-                        f"Warning: the chunk log {self.path} cannot be written ({self.write_error}); serving continues "
-                        "and the lines that cannot be written are counted (see the summary)."
+                        f"Warning: the chunk log {self.path} cannot be written ({self.write_error}); serving continues, "
+                        "and the lost lines are counted in the summary."
                     )
             if self._file is not None:
                 try:  # close drops what the failed write left buffered (and raises about it once more)
