@@ -49,7 +49,9 @@ class GuidanceConfig:
             raise QGFError(f"Guidance best_of_n must be >= 1 (got {self.best_of_n}).")
         if not (0.0 <= self.gate_m_min <= 1.0):
             raise QGFError(f"Guidance gate_m_min must be in [0, 1] (got {self.gate_m_min}).")
-        if self.gate_alpha < 0:
+        if not (self.ensemble_std_k >= 0):  # also refuses NaN
+            raise QGFError(f"Guidance ensemble_std_k must be >= 0 (got {self.ensemble_std_k}).")
+        if not (self.gate_alpha >= 0):  # also refuses NaN
             raise QGFError(f"Guidance gate_alpha must be >= 0 (got {self.gate_alpha}).")
 
     @property
