@@ -44,23 +44,26 @@ def serve_dir(root: str | os.PathLike | None = None) -> Path:
     return data_dir(root) / "serve"
 
 
+def critic_is_finished(critic_dir: str | os.PathLike) -> bool:
+    """True when config.json exists and does not say `"finished": false` (critics written before the
+    flag existed count as finished); an unreadable config is not finished."""
+    import json
+
+    try:
+        return json.loads((Path(critic_dir) / "config.json").read_text()).get("finished", True) is not False
+    except (OSError, ValueError):
+        return False
+
+
 def newest_critic(root: str | os.PathLike | None = None) -> Path:
     """The most recently written *finished* critic under data/critics/ (by its config.json mtime).
 
     A critic whose training is still running (or was killed) has `"finished": false` in its
     config.json and is never picked; critics written before that flag existed count as finished.
     """
-    import json
-
-    def finished(config: Path) -> bool:
-        try:
-            return json.loads(config.read_text()).get("finished", True) is not False
-        except (OSError, ValueError):
-            return False
-
     base = critics_dir(root)
     found = sorted(
-        (p for p in base.glob("*/config.json") if (p.parent / "model.safetensors").exists() and finished(p)),
+        (p for p in base.glob("*/config.json") if (p.parent / "model.safetensors").exists() and critic_is_finished(p.parent)),
         key=lambda p: p.stat().st_mtime,
     )
     if not found:

@@ -103,8 +103,11 @@ def action_spread(critic, chunk_file: Path, frames: np.ndarray, policy, n_chunks
 
     from qgf_core.chunks.store import open_store
 
+    from qgf_core.guidance import GuidanceConfig
+
     generator = torch.Generator().manual_seed(seed)
     eps = policy._normalizer.eps
+    spread = GuidanceConfig(best_of_n=n_chunks, best_of_n_guided=False, diagnose_unguided=False)
     within, per_obs_mean = [], []
     with open_store(chunk_file) as store:
         cameras = json.loads(store.f.attrs["cameras"]) if isinstance(store.f.attrs["cameras"], str) else list(store.f.attrs["cameras"])
@@ -115,11 +118,11 @@ def action_spread(critic, chunk_file: Path, frames: np.ndarray, policy, n_chunks
             raw_state = (state_norm * (std + eps) + mean).numpy()
             obs = {f"observation.images.{c}": np.asarray(store.f[f"frames/images/{c}"][f]) for c in cameras}
             obs["observation.state"] = raw_state
-            batch = policy.batch_from_observations([obs] * n_chunks)
-            result = policy.predict_chunk(batch, noise=policy.make_noise(n_chunks, generator))
-            with torch.no_grad():
-                q = critic(result.state.to(device), result.tokens.to(device), result.chunk.to(device))
-            q = (q.mean(dim=-1) if q.ndim == 2 else q).float().cpu().numpy()
+            # The best-of-N path samples the N candidates in one batch from one image encoding and
+            # scores every one of them (best_scores): the same code `--best-of-n` runs.
+            batch = policy.batch_from_observations(obs)
+            result = policy.predict_chunk(batch, noise=policy.make_noise(n_chunks, generator), guidance=spread, critic=critic)
+            q = result.diagnostics.best_scores[0].float().cpu().numpy()
             within.append(float(q.std()))
             per_obs_mean.append(float(q.mean()))
     within, per_obs_mean = np.asarray(within), np.asarray(per_obs_mean)
@@ -199,7 +202,7 @@ def write_quality(critic_dir: str | os.PathLike, figures: dict) -> Path:
     import matplotlib.pyplot as plt
 
     from qgf_core.critic.artifact import read_critic_config
-    from qgf_core.files import write_json_atomic
+    from qgf_core.files import write_bytes_atomic, write_json_atomic
 
     critic_dir = Path(critic_dir)
     plot = figures.get("_plot")
@@ -228,9 +231,7 @@ def write_quality(critic_dir: str | os.PathLike, figures: dict) -> Path:
         buffer = io.BytesIO()
         fig.savefig(buffer, format="png", dpi=100)
         plt.close(fig)
-        tmp = critic_dir / ".quality.png.tmp"
-        tmp.write_bytes(buffer.getvalue())
-        os.replace(tmp, critic_dir / "quality.png")
+        write_bytes_atomic(critic_dir / "quality.png", buffer.getvalue())
     return critic_dir / QUALITY_FILE
 
 

@@ -28,6 +28,8 @@ from pathlib import Path
 from qgf_core.critic.artifact import atomic_write_text, file_sha256, save_critic
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
 from qgf_core.errors import QGFError
+from qgf_core.files import write_bytes_atomic
+from qgf_core.paths import critic_is_finished as _is_finished
 
 STATE_FILE = "state.pt"
 
@@ -40,14 +42,6 @@ class TrainResult:
     val_td_loss: float
     curves: list[dict] = field(default_factory=list)
     examples_per_s: float = float("nan")  # training examples per second over this invocation (all members)
-
-
-def _is_finished(critic_dir: Path) -> bool:
-    config = Path(critic_dir) / "config.json"
-    try:
-        return json.loads(config.read_text()).get("finished", True) is not False
-    except (OSError, ValueError):
-        return False
 
 
 def _clear_unfinished(critic_dir: Path) -> None:
@@ -173,9 +167,7 @@ def _save_run_state(run_dir: Path, payload: dict) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
     torch.save(payload, buffer)
-    tmp = run_dir / f".{STATE_FILE}.tmp"
-    tmp.write_bytes(buffer.getvalue())
-    os.replace(tmp, run_dir / STATE_FILE)
+    write_bytes_atomic(run_dir / STATE_FILE, buffer.getvalue())
 
 
 def load_run_state(run_dir: Path) -> dict | None:
@@ -283,7 +275,11 @@ class TransitionView:
     def __getitem__(self, index: int):
         return {k: v[0] for k, v in self.__getitems__([int(index)]).items()}
 
-    collate = staticmethod(lambda data: data if isinstance(data, dict) else __import__("torch").utils.data.default_collate(data))
+    @staticmethod
+    def collate(data):
+        from qgf_core.chunks.dataset import ChunkDataset
+
+        return ChunkDataset.collate(data)
 
     def close(self) -> None:
         self.dataset.close()
@@ -329,9 +325,7 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=100)
     plt.close(fig)
-    tmp = critic_dir / ".curves.png.tmp"
-    tmp.write_bytes(buffer.getvalue())
-    os.replace(tmp, critic_dir / "curves.png")
+    write_bytes_atomic(critic_dir / "curves.png", buffer.getvalue())
 
 
 def train_critic(
