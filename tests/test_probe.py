@@ -156,7 +156,8 @@ def test_critic_statistics_match_scipy():
     assert flat["spearman"] is None and flat["regret"] == 0.0 and not flat["has_spread"]
 
 
-def test_probe_with_a_critic_scores_every_chunk(prober, tmp_path):
+def _probe_with_critic(prober, tmp_path):
+    """A one-state probe scored by a tiny random critic: (critic dir, probe JSON, payload)."""
     import torch
 
     from qgf_core.critic import CriticConfig, build_critic, load_critic, save_critic
@@ -171,10 +172,47 @@ def test_probe_with_a_critic_scores_every_chunk(prober, tmp_path):
     config = _config(states=1, critic=critic_dir)
     with_critic = Prober(config, prober.setup, policy=policy, critic=load_critic(critic_dir, policy=policy.identity))
     payload = run_probe(config, tmp_path / "p.json", prober=with_critic)
+    return critic_dir, tmp_path / "p.json", payload
+
+
+def test_probe_with_a_critic_scores_every_chunk(prober, tmp_path):
+    _, _, payload = _probe_with_critic(prober, tmp_path)
     (s,) = payload["states"]
     assert len(s["q"]) == 3 and all(math.isfinite(q) for q in s["q"]) and len(set(s["q"])) == 3
     assert s["critic_choice"] == int(np.argmax(s["q"])) and s["regret"] == max(s["p"]) - s["p"][s["critic_choice"]]
     assert payload["critic"]["name"] == "c1" and "spearman" in payload["summary"] and "regret" in payload["summary"]
+
+
+def test_rescoring_reuses_the_outcomes_and_reproduces_the_same_critic(prober, tmp_path):
+    import torch
+
+    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.probe.probe import rescore_probe
+
+    critic_dir, truth, payload = _probe_with_critic(prober, tmp_path)
+    (s,) = payload["states"]
+    again = rescore_probe(truth, critic_dir, tmp_path / "again.json")
+    (t,) = again["states"]
+    assert t["q"] == s["q"] and t["chunk_digest"] == s["chunk_digest"] and t["outcomes"] == s["outcomes"]
+    assert {k: t[k] for k in ("critic_choice", "regret", "spearman")} == {k: s[k] for k in ("critic_choice", "regret", "spearman")}
+
+    torch.manual_seed(1)  # another critic: same outcomes, its own scores
+    other = build_critic(CriticConfig(dim_model=16, n_layers=1, n_heads=2, dim_feedforward=32), 8, prober.policy.token_shape, 8)
+    other_dir = save_critic(tmp_path / "critics" / "c2", other, state_dim=8, action_dim=8, chunk_size=50,
+                            token_shape=prober.policy.token_shape, token_form=prober.policy.token_form, policy=prober.policy.identity,
+                            chunk_file="none", chunk_file_sha="none", selected_epoch=0, val_td_loss=float("nan"), train={})
+    rescored = rescore_probe(truth, other_dir, tmp_path / "c2.json")
+    (u,) = rescored["states"]
+    assert u["outcomes"] == s["outcomes"] and u["p"] == s["p"] and u["q"] != s["q"]
+    assert rescored["critic"]["name"] == "c2" and rescored["rescored_from"] == str(truth)
+    assert json.loads((tmp_path / "c2.json").read_text())["states"][0]["q"] == u["q"]
+
+    tampered = json.loads(truth.read_text())
+    tampered["states"][0]["chunk_digest"] = "0" * 16  # chunks this machine does not draw
+    (tmp_path / "tampered.json").write_text(json.dumps(tampered))
+    with pytest.raises(QGFError, match="differ from the ones .* rolled out"):
+        rescore_probe(tmp_path / "tampered.json", other_dir, tmp_path / "never.json")
+    assert not (tmp_path / "never.json").exists()
 
 
 def test_probe_of_a_recorded_session_replays_it_exactly(prober, tmp_path):

@@ -460,3 +460,31 @@ def test_disk_that_fills_while_recording_stops_with_one_sentence(tmp_path):
         assert float(ds[len(ds) - 1]["observation.state"][0]) == 100 * (finished - 1) + 9
     finally:
         subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_align_refuses_a_torn_or_live_recording_and_touches_nothing(rec, tmp_path):
+    """`qgf align` reads recordings: a torn one is refused with the repair command, a live one with a wait."""
+    from qgf_core.chunks.align import align
+    from qgf_core.errors import QGFError
+
+    tear_after_dataset_save(rec)
+    meta = rec / "meta" / "episodes" / "chunk-000" / "file-003.parquet"
+    meta.write_bytes(b"")
+    with pytest.raises(QGFError, match=r"interrupted while saving an episode .*qgf label .* --repair` rolls it back to its 3 complete"):
+        align([rec], tmp_path / "chunks.h5")
+    assert meta.stat().st_size == 0 and not (tmp_path / "chunks.h5").exists()
+
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, time
+        fd = os.open({str(rec)!r}, os.O_RDONLY | os.O_DIRECTORY)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        print("locked", flush=True)
+        time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(QGFError, match=r"is being recorded right now; align it once `qgf record` has finished"):
+            align([rec], tmp_path / "chunks.h5")
+    finally:
+        holder.kill()
+        holder.wait()

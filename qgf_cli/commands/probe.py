@@ -35,6 +35,7 @@ def command(
     critic: CriticOpt = None,
     workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="Processes, each probing whole states (default: one per core).", show_default=False)] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Result JSON, written after every state; rerun the same command to resume (default: data/probes/<source>.json).", show_default=False)] = None,
+    truth: Annotated[Optional[Path], typer.Option("--truth", help="Rescore: a finished probe JSON whose outcomes score --critic again (same states and chunks, no rollouts; its other settings are used).", show_default=False)] = None,
     distractor: Annotated[bool, typer.Option("--distractor", help="Fresh episodes: put the tape-measure distractor into the scene.")] = False,
     image_size: Annotated[int, typer.Option("--image-size", help="Fresh episodes: camera size in pixels (the shipped policy sees 64).")] = 64,
     device: DeviceOpt = "auto",
@@ -50,6 +51,8 @@ def command(
     Example: [bold]qgf probe --states 10 --chunks 8 --rollouts 4 --seed 300000[/bold]
 
     Example: [bold]qgf probe heldout-run --critic latest --out probe.json[/bold]
+
+    Example: [bold]qgf probe --truth probe.json --critic my-critic[/bold]  (another critic against the same truth, in seconds)
     """
     import sys
 
@@ -68,6 +71,9 @@ def command(
         if not session_dir.is_dir():
             raise QGFError(f"Session {session} not found (looked for {session_dir} and {raw_dir(data_dir) / session}); name a directory written by `qgf record`.")
     critic_dir = resolve_critic(critic, data_dir)
+    if truth is not None:
+        _rescore(truth, critic_dir, out, device, console)
+        return
     config = ProbeConfig(
         session=session_dir, states=states, chunks=chunks, rollouts=rollouts, seed=seed, at=at, replan_every=replan_every,
         timeout_s=timeout_s, policy=policy, critic=critic_dir, workers=workers or _default_workers(), device=device,
@@ -99,6 +105,29 @@ def command(
                        + (f", {f['resumed']} states resumed" if f["resumed"] else ""))
 
         payload = run_probe(config, out, on_progress=on_progress)
+    stdout = Console(width=None if sys.stdout.isatty() else 160)
+    for renderable in table_renderables(payload):
+        stdout.print(renderable)
+    console.print(f"Wrote {out}")
+
+
+def _rescore(truth: Path, critic_dir: Path | None, out: Path | None, device: str, console) -> None:
+    import sys
+
+    from rich.console import Console
+
+    from qgf_core.errors import QGFError
+    from qgf_core.probe.format import table_renderables
+    from qgf_core.probe.probe import rescore_probe
+    from qgf_core.progress import progress
+
+    if critic_dir is None:
+        raise QGFError("--truth rescores a critic against a finished probe; name the critic with --critic.")
+    out = out or truth.with_name(f"{truth.stem}-rescored-{critic_dir.name}.json")
+    with progress(console) as bar:
+        task = bar.add_task("rescore", total=None, info="")
+        payload = rescore_probe(truth, critic_dir, out, device=device,
+                                on_progress=lambda done, total: bar.update(task, completed=done, total=total, info=f"{done}/{total} states"))
     stdout = Console(width=None if sys.stdout.isatty() else 160)
     for renderable in table_renderables(payload):
         stdout.print(renderable)

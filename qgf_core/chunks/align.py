@@ -119,6 +119,19 @@ def open_dataset(path: Path):
         raise QGFError(f"Could not read the LeRobotDataset in {path} ({exc.__class__.__name__}: {str(exc).splitlines()[0]}).") from None
 
 
+def refuse_unfinished_recording(path: Path) -> None:
+    """Align reads recordings, never repairs them: one that is still being written, or that a kill tore
+    (a half-saved last episode), is refused with the command that finishes or repairs it."""
+    from qgf_core.rollouts.recovery import check_consistency
+
+    report = check_consistency(path)
+    if report.busy:
+        raise QGFError(f"{path} is being recorded right now; align it once `qgf record` has finished (Ctrl-C keeps every finished episode).")
+    if report.repairable:
+        raise QGFError(f"{path} was interrupted while saving an episode ({report.problems[0].rstrip('.')}); "
+                       f"`qgf label {path} --repair` rolls it back to its {report.episodes} complete episode(s), then align again.")
+
+
 def dataset_cameras(ds) -> list[str]:
     keys = [k for k in ds.meta.camera_keys if k.startswith(IMAGE_PREFIX)]
     if not keys:
@@ -349,6 +362,8 @@ def align(
         raise QGFError("No datasets to align; pass a dataset directory or a folder of them.")
     if replan_every is not None and replan_every < 1:
         raise QGFError(f"--replan-every must be at least 1, got {replan_every}.")
+    for path in datasets:
+        refuse_unfinished_recording(path)
     sessions = {p: read_session(p) if session_path(p).exists() else None for p in datasets}
     policy = resolve_policy(
         policy, {p: s.policy if s is not None else None for p, s in sessions.items()}, made="recorded",

@@ -315,12 +315,19 @@ class Prober:
             "replay_exact": state["replay_exact"], "restore_exact": exact,
             "q": None if q is None else [float(x) for x in q],
             "q_member_std": None if q_std is None else [float(x) for x in q_std],
-            "outcomes": outcomes, "rollout_steps": steps,
+            "chunk_digest": chunk_digest(actions), "outcomes": outcomes, "rollout_steps": steps,
             "wall_s": time.perf_counter() - started, "rollout_wall_s": rollout_wall,
             "rollout_frames": int(sum(map(sum, steps))),
         }
         record.update(state_statistics(outcomes, q))
         return record
+
+
+def chunk_digest(actions: np.ndarray) -> str:
+    """A short fingerprint of a state's candidate chunks: a rescored probe proves it drew the same ones."""
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(actions, dtype=np.float32).tobytes()).hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -543,6 +550,65 @@ def run_probe(config: ProbeConfig, out: Path, on_progress: Callable[[dict], None
         _run_pool(config, setup, todo, workers, tick, finished)
     payload = _payload(config, setup, settings, policy_id, critic_id, list(done.values()), True, time.perf_counter() - started, notes)
     write_json_atomic(out, payload)
+    return payload
+
+
+def rescore_probe(truth: Path, critic: Path, out: Path, *, device: str = "cpu",
+                  on_progress: Callable[[int, int], None] | None = None) -> dict:
+    """Score another critic against a finished probe's ground truth, without rolling anything out.
+
+    Each state is reached again from its seed (as the probe reached it), its N candidate chunks are drawn
+    again from the same seeded noise (their digest must match the file's, where the file has one), and
+    only Q is new: the outcomes are the file's. Seconds per critic instead of the probe's rollout hours.
+    """
+    import json
+
+    truth = Path(truth)
+    try:
+        old = json.loads(truth.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise QGFError(f"Cannot read the probe result {truth} ({exc.__class__.__name__}); pass a JSON written by `qgf probe`.") from None
+    if old.get("format") != FORMAT or not old.get("states"):
+        raise QGFError(f"{truth} is not a probe result with finished states; pass a JSON written by `qgf probe`.")
+    from dataclasses import fields
+
+    known = {f.name for f in fields(ProbeConfig)}
+    stored = {k: v for k, v in dict(old["config"]).items() if k in known}
+    config = ProbeConfig(**{**stored, "session": stored.get("session") and Path(stored["session"]), "critic": Path(critic),
+                            "workers": 1, "device": device, "states": max(s["index"] for s in old["states"]) + 1})
+    started = time.perf_counter()
+    setup, specs = plan_states(config)
+    policy_id, critic_id = identities(config)
+    if policy_id and (old.get("policy") or {}).get("fingerprint") not in (None, policy_id.get("fingerprint")):
+        raise QGFError(f"{truth} was probed with policy {old['policy'].get('name')!r}, not the one loaded here; rescore it where that policy is.")
+    prober = Prober(config, setup)
+    states, mismatched = [], []
+    try:
+        for n, record in enumerate(sorted(old["states"], key=lambda s: s["index"])):
+            spec = specs[record["index"]]
+            state = prober.fresh_state(spec) if spec["frame"] is None else prober.session_state(spec)
+            actions, q, q_std = prober.candidates(state["observation"], config.chunks, derive_seed(config.seed, _CHUNK_NOISE, spec["index"]))
+            digest = chunk_digest(actions)
+            if record.get("chunk_digest") not in (None, digest):
+                mismatched.append(record["index"])
+            new = {**record, "q": [float(x) for x in q], "q_member_std": None if q_std is None else [float(x) for x in q_std],
+                   "chunk_digest": digest}
+            for key in ("critic_choice", "critic_p", "regret", "spearman", "spearman_pvalue"):
+                new.pop(key, None)
+            new.update(state_statistics(record["outcomes"], q))
+            states.append(new)
+            if on_progress is not None:
+                on_progress(n + 1, len(old["states"]))
+    finally:
+        prober.close()
+    if mismatched:
+        raise QGFError(f"The chunks drawn here for states {mismatched[:5]} differ from the ones {truth} rolled out "
+                       "(another torch or machine?); its outcomes cannot score them, so nothing was written.")
+    notes = list(old.get("notes") or []) + [f"Outcomes reused from {truth} (rescored, no new rollouts)."]
+    payload = _payload(config, setup, _settings(config, setup, policy_id, critic_id), policy_id, critic_id, states,
+                       bool(old.get("complete")), time.perf_counter() - started, notes)
+    payload["rescored_from"] = str(truth)
+    write_json_atomic(Path(out), payload)
     return payload
 
 
