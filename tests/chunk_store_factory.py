@@ -8,7 +8,9 @@ Shared by tests that need a chunk store without running `qgf align` / `qgf extra
 Episodes alternate success / failure; chunks are produced every `replan_every` frames; the reward rule
 is the paper's (a chunk whose 50-step window contains the episode's last frame is terminal, reward 1
 iff the episode succeeded; otherwise its next frame is the next chunk's frame). Every
-`val_every`-th episode is in the validation split.
+`val_every`-th episode is in the validation split. With `scene_repeats` K, K consecutive episodes start
+from one identical observation (state and tokens of their first frame), as `qgf record --scene-repeats`
+gives, and every `val_every`-th scene is in the validation split.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def make_chunk_store(
     token_form: str = "connector-unscaled",
     token_policy: dict | None = None,
     seed: int = 0,
+    scene_repeats: int = 1,
 ) -> Path:
     path = Path(path)
     rng = np.random.default_rng(seed)
@@ -48,7 +51,8 @@ def make_chunk_store(
     token_policy = token_policy or policy
     n_frames = episodes * frames_per_episode
     outcomes = ["success" if e % 2 == 0 else "failure" for e in range(episodes)]
-    ep_split = np.array([1 if (e % val_every) == val_every - 1 else 0 for e in range(episodes)], np.uint8)
+    scene = np.arange(episodes) // scene_repeats  # a repeated scene stays on one side of the split
+    ep_split = np.array([1 if (s % val_every) == val_every - 1 else 0 for s in scene], np.uint8)
 
     chunk_frame, chunk_next, chunk_reward, chunk_terminal, chunk_episode = [], [], [], [], []
     for e in range(episodes):
@@ -86,7 +90,11 @@ def make_chunk_store(
                 compression="gzip",
                 chunks=(1, *image_hw, 3),
             )
-        frames["state"] = rng.standard_normal((n_frames, state_dim)).astype(np.float32)
+        state = rng.standard_normal((n_frames, state_dim)).astype(np.float32)
+        firsts = np.arange(episodes) * frames_per_episode
+        scene_first = firsts[(np.arange(episodes) // scene_repeats) * scene_repeats]
+        state[firsts] = state[scene_first]
+        frames["state"] = state
         frames["episode"] = np.repeat(np.arange(episodes, dtype=np.int64), frames_per_episode)
         frames["frame_index"] = np.tile(np.arange(frames_per_episode, dtype=np.int64), episodes)
 
@@ -106,9 +114,11 @@ def make_chunk_store(
         eps["split"] = ep_split
 
         if with_tokens:
+            token_data = rng.standard_normal((n_frames, *token_shape)).astype(np.float16)
+            token_data[firsts] = token_data[scene_first]
             tokens = f.create_dataset(
                 "tokens",
-                data=rng.standard_normal((n_frames, *token_shape)).astype(np.float16),
+                data=token_data,
                 chunks=(1, *token_shape),
             )
             tokens.attrs["policy"] = json.dumps(token_policy)

@@ -323,3 +323,51 @@ def test_same_observation_ranking_counts_only_mixed_groups():
     out = same_observation_ranking(q, success, keys)
     assert out["same_obs_groups"] == 1 and out["same_obs_pairs"] == 2 and out["same_obs_rank_accuracy"] == 1.0
     assert out["same_obs_pick_success"] == 1.0 and out["same_obs_random_success"] == pytest.approx(1 / 3)
+
+
+# --- the same-observation contrast loss ---------------------------------------------------------------
+
+def test_contrast_loss_ignores_the_state_value_and_matches_hand_computation():
+    from qgf_core.critic.iql import contrast_loss
+
+    g_a, g_b = torch.tensor([1.0, 0.0, 0.5]), torch.tensor([0.0, 0.0, 1.0])
+    offset = torch.tensor([3.0, -2.0, 0.7])  # any value of the state cancels in the difference
+    assert contrast_loss(g_a + offset, g_b + offset, g_a, g_b).item() == 0.0
+    q_a, q_b = torch.tensor([0.2, 0.1, 0.5]), torch.tensor([0.2, 0.0, 0.5])
+    expected = np.mean([(0.0 - 1.0) ** 2, (0.1 - 0.0) ** 2, (0.0 + 0.5) ** 2])
+    assert contrast_loss(q_a, q_b, g_a, g_b).item() == pytest.approx(expected)
+
+
+@pytest.fixture(scope="module")
+def repeated(tmp_path_factory):
+    # Pairs of episodes share their first observation; outcomes alternate, so every pair is mixed.
+    return make_chunk_store(tmp_path_factory.mktemp("rep") / "chunks.h5", episodes=8, token_shape=(8, 16), scene_repeats=2, val_every=4)
+
+
+def test_same_observation_groups_are_the_repeated_first_chunks_and_pairs_differ_in_return(repeated):
+    view = trainer.TransitionView(ChunkDataset(repeated, TRAIN), 0.99)
+    groups = view.same_observation_groups()
+    d = view.dataset
+    first_rows = sorted(i for i in range(len(d)) if d.frame[i] % 120 == 0)
+    assert len(first_rows) == 6  # scenes 0-2 train (two episodes each), scene 3 validation
+    assert sorted(int(r) for g in groups for r in g) == first_rows and all(len(g) == 2 for g in groups)
+    pairs = view.contrast_batch(np.random.default_rng(0), 16)
+    assert torch.all(pairs["return_a"] != pairs["return_b"])
+    states = {tuple(d.state[d.frame[i]].tolist()) for i in first_rows}  # each pair's one observation is a scene's first
+    assert {tuple(s.tolist()) for s in pairs["state"]} <= states and len(states) == 3
+    plain = trainer.TransitionView(ChunkDataset(make_chunk_store(repeated.parent / "plain.h5", episodes=6), TRAIN), 0.99)
+    assert plain.same_observation_groups() == []
+
+
+def test_contrast_training_is_deterministic_and_needs_repeated_scenes(repeated, store, tmp_path):
+    iql = IQLConfig(steps=4, eval_every=2, batch_size=4, target="mc", select_by="return", contrast_weight=1.0, contrast_pairs=4)
+    one = train_critic(repeated, tmp_path / "critics" / "a", tmp_path / "runs" / "a", MLP, iql, device="cpu", show_progress=False)
+    two = train_critic(repeated, tmp_path / "critics" / "b", tmp_path / "runs" / "b", MLP, iql, device="cpu", show_progress=False)
+    assert [r["train_q_loss"] for r in one.curves] == [r["train_q_loss"] for r in two.curves]
+    plain = train_critic(repeated, tmp_path / "critics" / "p", tmp_path / "runs" / "p", MLP,
+                         IQLConfig(steps=4, eval_every=2, batch_size=4, target="mc", select_by="return"), device="cpu", show_progress=False)
+    assert [r["train_q_loss"] for r in one.curves] != [r["train_q_loss"] for r in plain.curves]  # the pairs enter the loss
+    with pytest.raises(QGFError, match="has none in its training split; record critic data with `qgf record --scene-repeats K`"):
+        train_critic(store, tmp_path / "critics" / "n", tmp_path / "runs" / "n", MLP, iql, device="cpu", show_progress=False)
+    with pytest.raises(QGFError, match="--contrast-weight needs --target mc"):
+        IQLConfig(target="iql", contrast_weight=1.0)

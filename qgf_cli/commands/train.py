@@ -31,6 +31,8 @@ def command(
     eval_every: Annotated[Optional[int], typer.Option("--eval-every", min=1, help="With --steps: validate (and maybe keep) every N steps (default: steps / 20).", show_default=False)] = None,
     target: Annotated[Optional[str], typer.Option("--target", help=f"Q's regression target: iql (bootstrapped, the paper) or mc (the episode's Monte-Carlo return) {_FROM_PRESET}.", show_default=False)] = None,
     select_by: Annotated[Optional[str], typer.Option("--select-by", help=f"Keep the checkpoint with the lowest validation td loss (paper) or return loss (cannot keep an offset critic) {_FROM_PRESET}.", show_default=False)] = None,
+    contrast_weight: Annotated[Optional[float], typer.Option("--contrast-weight", min=0.0, help=f"With --target mc: weight of the loss on Q differences between chunks drawn from one observation (needs --scene-repeats data) {_FROM_PRESET}.", show_default=False)] = None,
+    contrast_pairs: Annotated[Optional[int], typer.Option("--contrast-pairs", min=1, help="Same-observation chunk pairs per step for --contrast-weight.", show_default=False)] = None,
     members: Annotated[Optional[int], typer.Option("--members", min=1, help="K independently seeded critics, deployed as one K-headed critic.", show_default=False)] = None,
     device: DeviceOpt = "auto",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Random seed; the same seed gives the same critic.", show_default=False)] = None,
@@ -92,7 +94,7 @@ def command(
     iql = replace(base_train, **given(
         expectile=expectile, discount=discount, polyak=polyak, lr=lr, weight_decay=weight_decay, batch_size=batch_size,
         grad_clip=grad_clip, epochs=epochs, steps=steps, eval_every=eval_every, target=target, select_by=select_by,
-        members=members, seed=seed, num_workers=num_workers,
+        members=members, seed=seed, num_workers=num_workers, contrast_weight=contrast_weight, contrast_pairs=contrast_pairs,
     ))
     if epochs is not None and steps is None:
         iql = replace(iql, steps=None)  # --epochs alone means an epoch budget, even on a step-budget preset

@@ -72,6 +72,8 @@ class IQLConfig:
     eval_every: int | None = None  # with `steps`: validate (and maybe keep) every this many steps; None: steps // 20
     target: str = "iql"  # "iql": bootstrapped IQL TD target (the paper); "mc": Monte-Carlo return of the episode
     select_by: str = "td"  # keep the checkpoint with the lowest validation "td" loss (paper) or "return" loss (MSE to the realized return)
+    contrast_weight: float = 0.0  # weight of the same-observation contrast loss (mc target): chunks drawn from one observation, ranked by their returns
+    contrast_pairs: int = 32  # same-observation chunk pairs per step for that loss
     members: int = 1  # K independently seeded critics (each with its own V), deployed as one K-headed critic
     seed: int = 0  # member k uses seed + k for its initialisation and data order; dropout draws from torch's RNG seeded with seed
     num_workers: int = 0  # DataLoader worker processes reading the chunk store
@@ -85,6 +87,12 @@ class IQLConfig:
             raise QGFError(f"--steps must be at least 1 (got {self.steps}).")
         if self.eval_every is not None and self.eval_every < 1:
             raise QGFError(f"--eval-every must be at least 1 (got {self.eval_every}).")
+        if not self.contrast_weight >= 0:
+            raise QGFError(f"--contrast-weight must be zero or positive (got {self.contrast_weight}).")
+        if self.contrast_weight > 0 and self.target != "mc":
+            raise QGFError("--contrast-weight needs --target mc: it compares realized returns of chunks from one observation.")
+        if self.contrast_pairs < 1:
+            raise QGFError(f"--contrast-pairs must be at least 1 (got {self.contrast_pairs}).")
         if self.epochs < 1:
             raise QGFError(f"--epochs must be at least 1 (got {self.epochs}).")
 

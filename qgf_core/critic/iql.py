@@ -154,14 +154,28 @@ def monte_carlo_returns(frame, next_frame, reward, terminal, discount: float):
     return returns.astype(np.float32)
 
 
-def mc_step(member: IQLMember, batch: dict[str, Tensor], config: IQLConfig) -> dict[str, float]:
-    """One Monte-Carlo regression step: L_Q = E[(Q(s, z, a) - G)^2], G the realized discounted return.
+def contrast_loss(q_a: Tensor, q_b: Tensor, return_a: Tensor, return_b: Tensor) -> Tensor:
+    """E[((Q(s, z, a) - Q(s, z, b)) - (G_a - G_b))^2] over pairs of chunks a, b drawn from one observation.
+
+    The state's value cancels in each difference, so only how Q depends on the chunk is fit; its minimum
+    is the same Q = E[G] as the regression's, so it sharpens the ranking without pulling calibration.
+    """
+    return ((q_a - q_b) - (return_a - return_b)).pow(2).mean()
+
+
+def mc_step(member: IQLMember, batch: dict[str, Tensor], config: IQLConfig, pairs: dict[str, Tensor] | None = None) -> dict[str, float]:
+    """One Monte-Carlo regression step: L_Q = E[(Q(s, z, a) - G)^2], G the realized discounted return,
+    plus `contrast_weight` x `contrast_loss` on `pairs` (chunks a, b from one observation) when given.
 
     No value model and no bootstrapping; the target critic still follows by Polyak so the two
     targets share the rest of the trainer.
     """
     q = member.q(batch["state"], batch["tokens"], batch["actions"])
     q_loss = (q - batch["return"]).pow(2).mean()
+    if pairs is not None and config.contrast_weight > 0:
+        both = member.q(pairs["state"].repeat(2, 1), pairs["tokens"].repeat(2, 1, 1), torch.cat([pairs["actions_a"], pairs["actions_b"]]))
+        q_a, q_b = both.chunk(2)
+        q_loss = q_loss + config.contrast_weight * contrast_loss(q_a, q_b, pairs["return_a"], pairs["return_b"])
     q_grad = _optimize(member, member.q_opt, member.q, q_loss, config.grad_clip)
     soft_update(member.q_target, member.online_q(), config.polyak)
     return {"q_loss": q_loss.item(), "v_loss": float("nan"), "q_grad_norm": float(q_grad), "v_grad_norm": float("nan"),

@@ -250,6 +250,54 @@ class TransitionView:
     def __len__(self) -> int:
         return len(self.dataset)
 
+    def same_observation_groups(self) -> list:
+        """Rows whose chunks were drawn from one and the same observation (identical state and visual tokens,
+        as the first chunks of a repeated scene are) and whose returns differ: the only rows whose contrast
+        says how Q should depend on the chunk with the state held fixed. Cached."""
+        import hashlib
+
+        import numpy as np
+
+        if getattr(self, "_groups", None) is not None:
+            return self._groups
+        d = self.dataset
+        frames = d.frame
+        keys: dict[bytes, list[int]] = {}
+        order = np.unique(frames)
+        for start in range(0, len(order), 1024):
+            block = order[start:start + 1024]
+            tokens = self._tokens[self._frame_row[block]] if self._tokens is not None else d._read_tokens(block)
+            for f, z in zip(block, tokens.numpy()):
+                digest = hashlib.blake2b(d.state[f].tobytes() + z.tobytes(), digest_size=16).digest()
+                keys.setdefault(digest, []).append(int(f))
+        row_of: dict[int, list[int]] = {}
+        for i, f in enumerate(frames):
+            row_of.setdefault(int(f), []).append(i)
+        groups = []
+        for same in keys.values():
+            if len(same) < 2:
+                continue
+            rows = np.asarray([i for f in same for i in row_of[f]], dtype=np.int64)
+            if np.ptp(self.returns[rows]) > 0:
+                groups.append(rows)
+        self._groups = groups
+        return groups
+
+    def contrast_batch(self, rng, n: int) -> dict:
+        """`n` pairs (a, b) of chunks from one observation with different returns (see same_observation_groups)."""
+        import numpy as np
+
+        groups = self.same_observation_groups()
+        a, b = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        for j, g in enumerate(rng.integers(len(groups), size=n)):
+            rows = groups[g]
+            a[j] = rows[rng.integers(len(rows))]
+            other = rows[self.returns[rows] != self.returns[a[j]]]
+            b[j] = other[rng.integers(len(other))]
+        first, second = self.__getitems__(a.tolist()), self.__getitems__(b.tolist())
+        return {"state": first["state"], "tokens": first["tokens"], "actions_a": first["actions"], "actions_b": second["actions"],
+                "return_a": first["return"], "return_b": second["return"]}
+
     def __getitems__(self, indices):
         import numpy as np
 
@@ -414,6 +462,10 @@ def train_critic(
     from qgf_core.critic.iql import mc_step
 
     step_fn = mc_step if iql.target == "mc" else iql_step
+    contrast = iql.contrast_weight > 0
+    if contrast and not train_set.same_observation_groups():
+        raise QGFError(f"--contrast-weight needs chunks drawn from one observation with different outcomes, and {chunk_file} has none "
+                       "in its training split; record critic data with `qgf record --scene-repeats K`.")
     val_indices = list(range(rank, len(val_set), world))
     val_loader = _loader(val_set, val_indices, max(iql.batch_size, 256), iql.num_workers)
     main = accelerator.is_main_process
@@ -442,7 +494,13 @@ def train_critic(
                 stream = batches(k, first)
                 for step in range(first + 1, last + 1):
                     batch = next(stream)
-                    stats = step_fn(member, _to(batch, accelerator.device), iql)
+                    if contrast:  # seeded by (member, step): a resumed run draws the same pairs
+                        import numpy as np
+
+                        pairs = _to(train_set.contrast_batch(np.random.default_rng([iql.seed + k, step]), iql.contrast_pairs), accelerator.device)
+                        stats = step_fn(member, _to(batch, accelerator.device), iql, pairs)
+                    else:
+                        stats = step_fn(member, _to(batch, accelerator.device), iql)
                     for key in sums:
                         sums[key] += stats[key]
                     n_steps += 1
