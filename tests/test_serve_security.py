@@ -402,3 +402,39 @@ def test_oversized_messages_are_refused_before_they_are_buffered(tiny_policy, ti
         remote.close()
     finally:
         running.stop()
+
+
+# --- our client reads replies through the same allow-list -----------------------------------------
+
+
+def test_client_reads_a_qgf_reply_and_refuses_a_hostile_one(tmp_path):
+    """A served chunk (TimedActions with the qgf extras) round-trips; a reply that would run code is refused."""
+    import torch
+    from lerobot.async_inference.helpers import TimedAction
+    from lerobot.transport import services_pb2
+
+    from qgf_core.errors import QGFError
+    from qgf_core.serve.client import RemoteChunkSource
+
+    timed = [TimedAction(timestamp=1.0 + i, timestep=i, action=torch.full((8,), float(i))) for i in range(3)]
+    timed[0].qgf_chunk = np.arange(24, dtype=np.float32).reshape(3, 8)
+    timed[0].qgf_diagnostics = {"guided": True, "q_unguided": 0.25, "delta_q": np.float32(0.5), "sample_ms": 3.0, "best": None}
+    replies = [pickle.dumps(timed)]
+
+    class Stub:  # stands in for the gRPC stub: GetActions answers the next queued reply
+        def GetActions(self, _request):
+            return services_pb2.Actions(data=replies.pop(0))
+
+    source = object.__new__(RemoteChunkSource)  # no channel: only `receive` is exercised
+    source.host_port, source.timeout_s, source.stub = "127.0.0.1:1", 5.0, Stub()
+    source._rpc = lambda what, call, *args: call(*args)
+    back = source.receive()
+    assert [type(t) for t in back] == [TimedAction] * 3 and [t.get_timestep() for t in back] == [0, 1, 2]
+    np.testing.assert_array_equal(back[0].qgf_chunk, timed[0].qgf_chunk)
+    assert back[0].qgf_diagnostics == timed[0].qgf_diagnostics and torch.equal(back[2].get_action(), timed[2].get_action())
+
+    marker = tmp_path / "marker"
+    replies.append(pickle.dumps([_RunsCode(marker)]))
+    with pytest.raises(QGFError, match=r"Refused the reply: it refers to \S*open, .*nothing in it was run \(sent by the server at 127\.0\.0\.1:1\)\.$"):
+        source.receive()
+    assert not marker.exists()

@@ -7,12 +7,13 @@ served path. The simulator's policy-keyed observation is turned into a robot's r
 per state name, one image per camera) and announced with lerobot's `hw_to_dataset_features`.
 
 The normalized chunk and the guidance diagnostics come back as extra attributes of the first
-`TimedAction` (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets.
+`TimedAction` (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets. Replies are unpickled
+through the server's own allow-list (`safe_pickle`), so a hostile server cannot run code here.
 """
 
 from __future__ import annotations
 
-import pickle  # nosec - lerobot's protocol; talk only to servers you trust
+import pickle  # nosec - what we send; replies are read through safe_pickle's allow-list
 import time
 from typing import Any
 
@@ -134,7 +135,12 @@ class RemoteChunkSource:
         while time.monotonic() < deadline:
             reply = self._rpc("GetActions", self.stub.GetActions, services_pb2.Empty())
             if reply.data:
-                return pickle.loads(reply.data)  # nosec
+                from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads
+
+                try:  # the same allow-list the server applies: a reply cannot run code here either
+                    return safe_loads(reply.data, "reply")
+                except RefusedPayload as exc:
+                    raise QGFError(f"{str(exc).rstrip('.')} (sent by the server at {self.host_port}).") from None
         raise QGFError(f"The server at {self.host_port} sent no chunk within {self.timeout_s:.0f} s; see its console for the error.")
 
     def next_chunk(self, observation: dict[str, Any], task: str) -> ChunkOutput:

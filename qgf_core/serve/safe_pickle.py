@@ -6,14 +6,15 @@ names, so a crafted payload runs code in the server. `safe_loads` resolves every
 names against an allow-list of what that protocol carries and refuses anything else before it is
 called or built:
 
-- lerobot's `TimedObservation` and `RemotePolicyConfig` dataclasses;
+- lerobot's `TimedObservation`, `RemotePolicyConfig` and `TimedAction` dataclasses;
 - numpy arrays, scalars and dtypes (numpy 1.x and 2.x module names), through wrappers that refuse
   the few argument forms that would allocate memory the payload does not contain;
 - torch tensors through torch's own `_rebuild_tensor_v2`, their storage loaded with
   `torch.load(weights_only=True)` (torch's own restricted unpickler), never the stock
   `_load_from_bytes`, which unpickles with `weights_only=False`;
 - plain builtins (`set`, `frozenset`, `complex`, `bytes`/`bytearray` from data, `OrderedDict`), and
-  protocol 0/1's `copyreg._reconstructor` for the two lerobot dataclasses only.
+  protocol 0/1's `copyreg._reconstructor` for the three lerobot dataclasses only (TimedAction: replies
+  our client reads).
 
 The payload may set attributes (pickle's BUILD) only on fresh instances of those data classes,
 never on a class, function or shared singleton, so it cannot rewire a class for later payloads.
@@ -89,7 +90,7 @@ def _encode(text, encoding="latin1", errors="strict"):
 def _allowed() -> dict[tuple[str, str], Any]:
     import numpy as np
     import torch
-    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
+    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
     from torch._utils import _rebuild_tensor_v2
 
     try:
@@ -128,7 +129,7 @@ def _allowed() -> dict[tuple[str, str], Any]:
 
     def reconstructor(cls, base, state):
         # Protocol 0/1 dataclass instances: copyreg._reconstructor(cls, object, None) is object.__new__(cls).
-        if cls not in (TimedObservation, RemotePolicyConfig) or base is not _OBJECT or state is not None:
+        if cls not in (TimedObservation, TimedAction, RemotePolicyConfig) or base is not _OBJECT or state is not None:
             raise RefusedPayload("it calls copyreg._reconstructor on something other than a lerobot message")
         return object.__new__(cls)
 
@@ -137,6 +138,7 @@ def _allowed() -> dict[tuple[str, str], Any]:
         ("builtins", "object"): _OBJECT,
         ("lerobot.async_inference.helpers", "TimedObservation"): TimedObservation,
         ("lerobot.async_inference.helpers", "RemotePolicyConfig"): RemotePolicyConfig,
+        ("lerobot.async_inference.helpers", "TimedAction"): TimedAction,  # a server's reply, read by our client
         ("numpy", "ndarray"): _NDARRAY,
         ("numpy", "dtype"): dtype,
         ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
@@ -162,9 +164,9 @@ def _buildable() -> tuple[type, ...]:
     """Types whose fresh instances a payload may fill in (pickle BUILD): the data, never classes or functions."""
     import numpy as np
     import torch
-    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
+    from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 
-    return (TimedObservation, RemotePolicyConfig, np.ndarray, np.dtype, torch.Tensor, OrderedDict)
+    return (TimedObservation, TimedAction, RemotePolicyConfig, np.ndarray, np.dtype, torch.Tensor, OrderedDict)
 
 
 class RestrictedUnpickler(pickle._Unpickler):  # the pure-Python Unpickler, so that its BUILD can be checked too
