@@ -14,6 +14,7 @@ episode in progress and leaves the dataset readable.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import signal
 import threading
@@ -361,9 +362,23 @@ def _record_parallel(writer, config: RecordConfig, factory, finished: Callable[[
     jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i), config)
             for i in range(first, first + config.episodes)]
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(processes=min(config.workers, len(jobs)), initializer=_worker_start, initargs=(factory,))
+    workers = min(config.workers, len(jobs))
+    pool = ctx.Pool(processes=workers, initializer=_worker_start, initargs=(factory,))
+    # At most 2 episodes per worker in flight: writing is serial here, so without a bound the workers run
+    # ahead and their finished episodes pile up in this process's memory (measured: +0.3 GB a minute).
+    todo, in_flight = iter(jobs), collections.deque()
+
+    def submit() -> None:
+        job = next(todo, None)
+        if job is not None:
+            in_flight.append(pool.apply_async(_worker_episode, (job,)))
+
     try:
-        for index, frames, result in pool.imap(_worker_episode, jobs):  # in order, while later ones run
+        for _ in range(2 * workers):
+            submit()
+        while in_flight:
+            index, frames, result = in_flight.popleft().get()  # in order, while later ones run
+            submit()
             if index != writer.num_episodes:
                 raise QGFError(f"Episode {index} came back out of order (the dataset holds {writer.num_episodes}); nothing after it was written.")
             try:
