@@ -59,7 +59,9 @@ else
   UV="$PY -m uv"
 fi
 
-# 4. The locked environment, with the test extra.
+# 4. The locked environment, with the test extra. Bytecode is compiled once here: where
+# PYTHONDONTWRITEBYTECODE is set (as on these machines) Python never caches it itself, and every
+# process would recompile torch, transformers and lerobot on start (measured: 17 s -> 7 s per import).
 say "syncing .venv from uv.lock"
-UV_PYTHON="$PY" $UV sync --frozen --extra test --quiet
+UV_PYTHON="$PY" $UV sync --frozen --extra test --quiet --compile-bytecode
 say "done: $(.venv/bin/qgf --version)"
