@@ -369,3 +369,60 @@ def test_scene_repeats_share_the_scene_but_not_the_noise(tiny_policy_dir, tmp_pa
     session = json.loads((root / "qgf_session.json").read_text())
     assert [e["seed"] for e in session["episodes"]] == [5, 5, 6]
     assert session["extra"]["scene_repeats"] == 2
+
+
+def test_parallel_recording_keeps_at_most_two_episodes_per_worker_in_flight(monkeypatch):
+    """The serial writer is the bottleneck: workers must not run ahead and pile finished episodes up in memory."""
+    import multiprocessing
+
+    from qgf_core.rollouts import recorder
+
+    state = {"submitted": 0, "written": 0, "ahead": 0}
+
+    class Done:
+        def __init__(self, value):
+            self.value = value
+
+        def get(self):
+            return self.value
+
+    class FakePool:  # runs each job at submission, counting how far submission gets ahead of writing
+        def __init__(self, processes, initializer=None, initargs=()):
+            self.processes = processes
+
+        def apply_async(self, fn, args):
+            (index, scene, noise, config), = args
+            state["submitted"] += 1
+            state["ahead"] = max(state["ahead"], state["submitted"] - state["written"])
+            return Done((index, [{"frame": index}], f"result {index}"))
+
+        def close(self):
+            pass
+
+        def terminate(self):
+            pass
+
+        def join(self):
+            pass
+
+    class FakeContext:
+        Pool = FakePool
+
+    class Writer:
+        num_episodes = 0
+
+        def add_frame(self, frame):
+            assert frame == {"frame": self.num_episodes}
+
+    writer = Writer()
+
+    def finished(result, scene):
+        assert result == f"result {writer.num_episodes}"
+        writer.num_episodes += 1
+        state["written"] += 1
+
+    monkeypatch.setattr(multiprocessing, "get_context", lambda method: FakeContext())
+    config = recorder.RecordConfig(episodes=20, workers=3)
+    recorder._record_parallel(writer, config, factory=None, finished=finished)
+    assert state["written"] == state["submitted"] == 20 and writer.num_episodes == 20
+    assert state["ahead"] == 2 * 3 + 1  # two per worker in flight, plus the one being written
