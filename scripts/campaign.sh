@@ -11,8 +11,10 @@ set -euo pipefail
 D=${1:-data/campaign}
 QGF=${QGF:-.venv/bin/qgf}
 WORKERS=${WORKERS:-$(nproc)}
-CRITIC_EPISODES=${CRITIC_EPISODES:-400}     # frozen-policy rollouts for the critic (seeds 0..)
-SCENE_REPEATS=${SCENE_REPEATS:-2}           # noise draws per critic scene (contrast between chunks of one scene)
+CRITIC_EPISODES=${CRITIC_EPISODES:-400}     # frozen-policy rollouts for the critic
+SCENE_REPEATS=${SCENE_REPEATS:-8}           # noise draws per critic scene (contrast between chunks of one scene)
+SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most this many (the writer slows as a session grows)
+CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no success took over 16.4 s in 387 measured episodes)
 EVAL_EPISODES=${EVAL_EPISODES:-200}         # per condition, held-out paired seeds 100000..
 TRAIN_ARGS=${TRAIN_ARGS:-}                  # e.g. "--target mc" or "--preset paper"
 CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon8-rerank"}
@@ -34,10 +36,15 @@ record() {
 
 mkdir -p "$D"
 date -u +"start %FT%TZ"
-# 1. critic data: the frozen policy, SCENE_REPEATS noise draws per scene (seeds 0..)
-record critic-data "$CRITIC_EPISODES" 0 --condition critic-data --scene-repeats "$SCENE_REPEATS"
+# 1. critic data: the frozen policy, SCENE_REPEATS noise draws per scene; session k has scene seeds 1000 k ..
+left=$CRITIC_EPISODES k=0 sessions=()
+while [ "$left" -gt 0 ]; do
+  n=$(( left < SESSION_EPISODES ? left : SESSION_EPISODES ))
+  record "critic-data-$k" "$n" $(( 1000 * k )) --condition critic-data --scene-repeats "$SCENE_REPEATS" --timeout-s "$CRITIC_TIMEOUT"
+  sessions+=("$D/raw/critic-data-$k"); left=$(( left - n )); k=$(( k + 1 ))
+done
 # 2-4. chunks, tokens, critic (the sim preset; its quality figures are printed and saved beside it)
-[ -f "$D/chunks.h5" ] || run align "$D/raw/critic-data" --out "$D/chunks.h5" --val-episodes $(( CRITIC_EPISODES / 10 )) --seed 0 --data-dir "$D"
+[ -f "$D/chunks.h5" ] || run align "${sessions[@]}" --out "$D/chunks.h5" --val-episodes $(( CRITIC_EPISODES >= 5 ? CRITIC_EPISODES / 5 : 1 )) --seed 0 --data-dir "$D"
 run extract "$D/chunks.h5" --data-dir "$D"
 [ -f "$D/critics/critic/config.json" ] || run train "$D/chunks.h5" --name critic --data-dir "$D" $TRAIN_ARGS
 # 5. evaluation on held-out seeds, paired across conditions (same scenes and sampler noise)
