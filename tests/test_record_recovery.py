@@ -304,20 +304,26 @@ def test_record_under_a_regular_file_is_one_sentence(tmp_path):
         open_recording(blocker / "raw" / "run1", resume=False)
 
 
+def _hold_lock(root: Path) -> subprocess.Popen:
+    """Another process that holds `root`'s recording lock (as a live `qgf record` does) until killed."""
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, time
+        fd = os.open({str(root)!r}, os.O_RDONLY | os.O_DIRECTORY)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        print("locked", flush=True)
+        time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
 def test_a_live_recording_is_never_touched(rec):
     """Another process holding the recording lock: recovery and the check leave everything alone."""
     from qgf_core.rollouts.recovery import check_consistency, recover_recording
 
     (rec / "meta" / "episodes" / "chunk-000" / "file-002.parquet").write_bytes(b"")  # looks torn
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import fcntl, os, sys, time
-        fd = os.open({str(rec)!r}, os.O_RDONLY | os.O_DIRECTORY)
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        print("locked", flush=True)
-        time.sleep(60)
-    """)], stdout=subprocess.PIPE, text=True)
+    holder = _hold_lock(rec)
     try:
-        assert holder.stdout.readline().strip() == "locked"
         report = recover_recording(rec)
         assert report.busy and not report.dropped and not report.removed
         assert (rec / "meta" / "episodes" / "chunk-000" / "file-002.parquet").stat().st_size == 0
@@ -474,15 +480,8 @@ def test_align_refuses_a_torn_or_live_recording_and_touches_nothing(rec, tmp_pat
         align([rec], tmp_path / "chunks.h5")
     assert meta.stat().st_size == 0 and not (tmp_path / "chunks.h5").exists()
 
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import fcntl, os, time
-        fd = os.open({str(rec)!r}, os.O_RDONLY | os.O_DIRECTORY)
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        print("locked", flush=True)
-        time.sleep(60)
-    """)], stdout=subprocess.PIPE, text=True)
+    holder = _hold_lock(rec)
     try:
-        assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(QGFError, match=r"is being recorded right now; align it once `qgf record` has finished"):
             align([rec], tmp_path / "chunks.h5")
     finally:

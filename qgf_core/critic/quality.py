@@ -180,9 +180,7 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
         "q_return_mse": float(np.mean((q - view.returns) ** 2)),
     }
     # Chunks from identical observations (the first chunk of a repeated scene): does Q rank the actions?
-    b = view.__getitems__(list(range(len(view))))
-    keys = [s_.numpy().tobytes() + z.numpy().astype(np.float16).tobytes() for s_, z in zip(b["state"], b["tokens"])]
-    figures.update(same_observation_ranking(q, success, keys))
+    figures.update(same_observation_ranking(q, success, view.observation_keys()))
     if policy is not None:
         rng = np.random.default_rng(seed)
         frames = np.unique(d.frame)

@@ -250,38 +250,37 @@ class TransitionView:
     def __len__(self) -> int:
         return len(self.dataset)
 
-    def same_observation_groups(self) -> list:
-        """Rows whose chunks were drawn from one and the same observation (identical state and visual tokens,
-        as the first chunks of a repeated scene are) and whose returns differ: the only rows whose contrast
-        says how Q should depend on the chunk with the state held fixed. Cached."""
+    def observation_keys(self) -> list[bytes]:
+        """Per chunk, a digest of its observation (state and visual tokens): chunks drawn from one and the same
+        observation, as the first chunks of a repeated scene are, share a key. Cached."""
         import hashlib
 
         import numpy as np
 
-        if getattr(self, "_groups", None) is not None:
-            return self._groups
-        d = self.dataset
-        frames = d.frame
-        keys: dict[bytes, list[int]] = {}
-        order = np.unique(frames)
-        for start in range(0, len(order), 1024):
-            block = order[start:start + 1024]
-            tokens = self._tokens[self._frame_row[block]] if self._tokens is not None else d._read_tokens(block)
-            for f, z in zip(block, tokens.numpy()):
-                digest = hashlib.blake2b(d.state[f].tobytes() + z.tobytes(), digest_size=16).digest()
-                keys.setdefault(digest, []).append(int(f))
-        row_of: dict[int, list[int]] = {}
-        for i, f in enumerate(frames):
-            row_of.setdefault(int(f), []).append(i)
-        groups = []
-        for same in keys.values():
-            if len(same) < 2:
-                continue
-            rows = np.asarray([i for f in same for i in row_of[f]], dtype=np.int64)
-            if np.ptp(self.returns[rows]) > 0:
-                groups.append(rows)
-        self._groups = groups
-        return groups
+        if getattr(self, "_keys", None) is None:
+            d = self.dataset
+            order = np.unique(d.frame)
+            digest: dict[int, bytes] = {}
+            for start in range(0, len(order), 1024):
+                block = order[start:start + 1024]
+                tokens = self._tokens[self._frame_row[block]] if self._tokens is not None else d._read_tokens(block)
+                for f, z in zip(block, tokens.numpy()):
+                    digest[int(f)] = hashlib.blake2b(d.state[f].tobytes() + z.tobytes(), digest_size=16).digest()
+            self._keys = [digest[int(f)] for f in d.frame]
+        return self._keys
+
+    def same_observation_groups(self) -> list:
+        """Rows of chunks drawn from one observation (`observation_keys`) whose returns differ: the only rows
+        whose contrast says how Q should depend on the chunk with the state held fixed. Cached."""
+        import numpy as np
+
+        if getattr(self, "_groups", None) is None:
+            rows_of: dict[bytes, list[int]] = {}
+            for i, key in enumerate(self.observation_keys()):
+                rows_of.setdefault(key, []).append(i)
+            groups = [np.asarray(rows, dtype=np.int64) for rows in rows_of.values() if len(rows) > 1]
+            self._groups = [rows for rows in groups if np.ptp(self.returns[rows]) > 0]
+        return self._groups
 
     def contrast_batch(self, rng, n: int) -> dict:
         """`n` pairs (a, b) of chunks from one observation with different returns (see same_observation_groups)."""
