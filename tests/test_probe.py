@@ -287,3 +287,14 @@ def test_two_worker_processes_give_the_same_numbers(tiny_probe, tmp_path):
     assert run.returncode == 0, run.stderr
     strip = lambda s: {k: v for k, v in s.items() if "wall" not in k}  # noqa: E731
     assert [strip(s) for s in json.loads(out.read_text())["states"]] == [strip(s) for s in tiny_probe[1]["states"]]
+
+
+def test_a_file_that_is_not_a_finished_probe_is_one_sentence(tmp_path):
+    from qgf_core.probe.probe import read_probe_result
+
+    for name, text in (("list.json", "[1]"), ("other.json", '{"format": "qgf-session"}'), ("broken.json", "{")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(QGFError, match=r"(is not a probe result with finished states|Cannot read the probe result)"):
+            read_probe_result(tmp_path / name)
+    with pytest.raises(QGFError, match=r"Cannot read the probe result .*missing\.json \(FileNotFoundError\)"):
+        read_probe_result(tmp_path / "missing.json")

@@ -118,11 +118,12 @@ def _rescore(truth: Path, critic_dir: Path | None, out: Path | None, device: str
 
     from qgf_core.errors import QGFError
     from qgf_core.probe.format import table_renderables
-    from qgf_core.probe.probe import rescore_probe
+    from qgf_core.probe.probe import read_probe_result, rescore_probe
     from qgf_core.progress import progress
 
     if critic_dir is None:
         raise QGFError("--truth rescores a critic against a finished probe; name the critic with --critic.")
+    read_probe_result(truth)  # a bad file fails here, before the progress bar
     out = out or truth.with_name(f"{truth.stem}-rescored-{critic_dir.name}.json")
     with progress(console) as bar:
         task = bar.add_task("rescore", total=None, info="")

@@ -553,6 +553,19 @@ def run_probe(config: ProbeConfig, out: Path, on_progress: Callable[[dict], None
     return payload
 
 
+def read_probe_result(path: Path) -> dict:
+    """A finished probe's JSON, or one sentence saying why the file is not one."""
+    import json
+
+    try:
+        payload = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise QGFError(f"Cannot read the probe result {path} ({exc.__class__.__name__}); pass a JSON written by `qgf probe`.") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT or not payload.get("states"):
+        raise QGFError(f"{path} is not a probe result with finished states; pass a JSON written by `qgf probe`.")
+    return payload
+
+
 def rescore_probe(truth: Path, critic: Path, out: Path, *, device: str = "cpu",
                   on_progress: Callable[[int, int], None] | None = None) -> dict:
     """Score another critic against a finished probe's ground truth, without rolling anything out.
@@ -561,15 +574,8 @@ def rescore_probe(truth: Path, critic: Path, out: Path, *, device: str = "cpu",
     again from the same seeded noise (their digest must match the file's, where the file has one), and
     only Q is new: the outcomes are the file's. Seconds per critic instead of the probe's rollout hours.
     """
-    import json
-
     truth = Path(truth)
-    try:
-        old = json.loads(truth.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise QGFError(f"Cannot read the probe result {truth} ({exc.__class__.__name__}); pass a JSON written by `qgf probe`.") from None
-    if old.get("format") != FORMAT or not old.get("states"):
-        raise QGFError(f"{truth} is not a probe result with finished states; pass a JSON written by `qgf probe`.")
+    old = read_probe_result(truth)
     from dataclasses import fields
 
     known = {f.name for f in fields(ProbeConfig)}
