@@ -99,3 +99,32 @@ def test_missing_or_foreign_dataset_exits_2_with_one_line(tmp_path):
         assert result.returncode == 2
         lines = [line for line in result.stderr.splitlines() if line.strip()]
         assert "Traceback" not in result.stderr and lines[0].startswith("Error:") and str(path.name) in result.stderr
+
+
+@pytest.mark.parametrize(
+    "file, text, words",
+    [
+        ("qgf_session.json", "{torn", ["qgf_session.json", "not valid JSON"]),
+        ("qgf_session.json", '{"format": "qgf-session", "version": 7}', ["version 7", "upgrade qgf"]),
+        ("qgf_session.json", '{"format": "qgf-session", "version": 1, "condition": "c", "policy": {}, "colour": 1}',
+         ["fields of a qgf session", "colour"]),
+        ("qgf_labels.json", "[1, 2]", ["qgf_labels.json", "JSON object"]),
+        ("qgf_labels.json", '{"format": "qgf-labels", "version": 1, "episodes": {"0": {"outcome": "success"}}}',
+         ["does not hold qgf labels"]),
+    ],
+)
+def test_damaged_session_or_labels_file_is_one_sentence_and_left_alone(dataset, file, text, words):
+    """Every way these small JSON files can be damaged ends in one QGFError naming the file; nothing is rewritten."""
+    from qgf_core.errors import QGFError
+    from qgf_core.rollouts.labels import read_labels
+    from qgf_core.rollouts.session import read_session
+
+    (dataset / file).write_text(text)
+    with pytest.raises(QGFError) as caught:
+        (read_session if file == "qgf_session.json" else read_labels)(dataset)
+    message = str(caught.value)
+    assert all(w in message for w in words), message
+    assert "\n" not in message and (dataset / file).read_text() == text
+    if file == "qgf_labels.json":  # and the command says the same sentence
+        result = qgf("label", dataset, "--list")
+        assert isinstance(result.exception, QGFError) and str(result.exception) == message

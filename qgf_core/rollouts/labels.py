@@ -7,13 +7,12 @@ overrides it and both stay in the history.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
 from qgf_core.errors import QGFError
-from qgf_core.files import write_json_atomic
+from qgf_core.files import read_versioned_json, write_json_atomic
 
 LABELS_FILE = "qgf_labels.json"
 LABELS_FORMAT = "qgf-labels"
@@ -52,13 +51,12 @@ def read_labels(dataset_dir: Path) -> dict[int, Label]:
         raise QGFError(f"Dataset directory {dataset_dir} does not exist.")
     if not path.exists():
         return {}
+    raw = read_versioned_json(path, LABELS_FORMAT, LABELS_VERSION,
+                              fix="restore it from a backup, or delete it and label the episodes again (`qgf label`)")
     try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise QGFError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}); restore it from history or delete it to relabel.") from None
-    if raw.get("format") != LABELS_FORMAT or raw.get("version") != LABELS_VERSION:
-        raise QGFError(f"{path} is not a version-{LABELS_VERSION} qgf labels file.")
-    return {int(k): Label(**v) for k, v in raw.get("episodes", {}).items()}
+        return {int(k): Label(**v) for k, v in raw.get("episodes", {}).items()}
+    except (TypeError, ValueError) as exc:
+        raise QGFError(f"{path} does not hold qgf labels ({exc}); restore it from a backup, or delete it and label the episodes again.") from None
 
 
 def write_labels(dataset_dir: Path, labels: dict[int, Label]) -> None:

@@ -6,13 +6,12 @@ See docs/architecture.md for the fields.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from qgf_core.errors import QGFError
-from qgf_core.files import write_json_atomic
+from qgf_core.files import read_versioned_json, write_json_atomic
 
 SESSION_FILE = "qgf_session.json"
 SESSION_FORMAT = "qgf-session"
@@ -64,17 +63,14 @@ def read_session(dataset_dir: Path) -> Session:
             f"{dataset_dir} has no {SESSION_FILE}: it was not recorded by `qgf record` (pass --condition/--policy where "
             f"supported), or its recording was interrupted before the first episode (then `qgf record --out {dataset_dir}` starts it afresh)."
         )
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise QGFError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}).") from None
-    if raw.get("format") != SESSION_FORMAT:
-        raise QGFError(f"{path} is not a qgf session file.")
-    if raw.get("version") != SESSION_VERSION:
-        raise QGFError(f"{path} has session version {raw.get('version')}, this qgf reads {SESSION_VERSION}; upgrade qgf.")
+    raw = read_versioned_json(path, SESSION_FORMAT, SESSION_VERSION,
+                              fix=f"it cannot be repaired by qgf; record the session again, or restore {SESSION_FILE} from a backup")
     raw = {k: v for k, v in raw.items() if k not in ("format", "version")}
-    episodes = [EpisodeRecord(**e) for e in raw.pop("episodes", [])]
-    return Session(**raw, episodes=episodes)
+    try:
+        episodes = [EpisodeRecord(**e) for e in raw.pop("episodes", [])]
+        return Session(**raw, episodes=episodes)
+    except TypeError as exc:  # a field this qgf does not know, or a missing one
+        raise QGFError(f"{path} does not have the fields of a qgf session ({exc}); it was written by another qgf version or edited by hand.") from None
 
 
 def write_session(dataset_dir: Path, session: Session) -> None:
