@@ -154,7 +154,7 @@ class _CtrlCAfter:
 
 
 def test_ctrl_c_mid_episode_keeps_finished_episodes(tmp_path, tiny_policy, monkeypatch):
-    from qgf_core.rollouts import recorder
+    from qgf_core.rollouts import command
     from qgf_core.rollouts.dataset import open_dataset
     from qgf_core.rollouts.session import read_session
     from qgf_core.rollouts.sources import LocalPolicySource
@@ -163,11 +163,11 @@ def test_ctrl_c_mid_episode_keeps_finished_episodes(tmp_path, tiny_policy, monke
         source = _CtrlCAfter(LocalPolicySource(tiny_policy, seed=seed), episode=1, frame=REPLAN)
         return source, tiny_policy.identity, None, None, list(tiny_policy.camera_keys)
 
-    monkeypatch.setattr(recorder, "_chunk_source", interrupted_source)
+    monkeypatch.setattr(command, "_chunk_source", interrupted_source)
     root = tmp_path / "interrupted"
-    request = recorder.RecordRequest(root=root, episodes=3, timeout_s=TIMEOUT_S, replan_every=REPLAN, seed=3, device="cpu")
+    request = command.RecordRequest(root=root, episodes=3, timeout_s=TIMEOUT_S, replan_every=REPLAN, seed=3, device="cpu")
     with pytest.raises(KeyboardInterrupt):
-        recorder.record(request)
+        command.record(request)
     assert [e.episode_index for e in read_session(root).episodes] == [0]
     assert open_dataset(root).num_episodes == 1
     assert not (root / "images").exists()  # the half episode's temporary frames are gone
@@ -256,7 +256,7 @@ def test_sim_robot_path_asks_the_operator(tmp_path, tiny_policy_dir):
     with the simulator as the robot; the operator ends each episode and gives its outcome."""
     from qgf_core.rollouts.dataset import open_dataset
     from qgf_core.rollouts.labels import read_labels
-    from qgf_core.rollouts.recorder import RecordRequest, record
+    from qgf_core.rollouts.command import RecordRequest, record
     from qgf_core.rollouts.session import read_session
 
     asked = []
@@ -375,7 +375,7 @@ def test_parallel_recording_keeps_at_most_two_episodes_per_worker_in_flight(monk
     """The serial writer is the bottleneck: workers must not run ahead and pile finished episodes up in memory."""
     import multiprocessing
 
-    from qgf_core.rollouts import recorder
+    from qgf_core.rollouts import parallel, recorder
 
     state = {"submitted": 0, "written": 0, "ahead": 0}
 
@@ -423,6 +423,6 @@ def test_parallel_recording_keeps_at_most_two_episodes_per_worker_in_flight(monk
 
     monkeypatch.setattr(multiprocessing, "get_context", lambda method: FakeContext())
     config = recorder.RecordConfig(episodes=20, workers=3)
-    recorder._record_parallel(writer, config, factory=None, finished=finished)
+    parallel.record_parallel(writer, config, factory=None, finished=finished)
     assert state["written"] == state["submitted"] == 20 and writer.num_episodes == 20
     assert state["ahead"] == 2 * 3 + 1  # two per worker in flight, plus the one being written

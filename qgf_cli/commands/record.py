@@ -82,7 +82,7 @@ def command(
     if resume and not root.exists():
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
 
-    from qgf_core.rollouts.recorder import RecordRequest, record
+    from qgf_core.rollouts.command import RecordRequest, record
 
     remote_source = None
     if server is not None:
