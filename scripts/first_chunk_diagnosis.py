@@ -14,6 +14,8 @@
    to it; label: the episode's success. Trained on nested subsets of the training scenes (a learning curve),
    scored on the truth set by the same pair accuracy and by the success of its pick among the N chunks.
    This is an upper reference for a critic that must read the bottle from visual tokens instead.
+3. Whether the visual tokens hold the bottle's position: ridge regression from the first frame's tokens z
+   (the critic's input) to the true bottle xy, on held-out scenes.
 
 Writes <out>/first_chunk_diagnosis.json and prints a table. Sim-only; needs no GPU (about 5 minutes on one core).
 """
@@ -80,6 +82,7 @@ def store_first_chunks(store: Path, raw: list[Path], policy, env) -> dict:
         episode = f["chunks/episode"][:][first]
         split = f["chunks/split"][:][first]
         normalized = f["chunks/actions"][first]
+        tokens = f["tokens"][first].astype(np.float32) if "tokens" in f else None
         names = [n.decode() if isinstance(n, bytes) else n for n in f["episodes/dataset"][:]]
         indices = f["episodes/episode_index"][:]
         outcomes = [o.decode() if isinstance(o, bytes) else o for o in f["episodes/outcome"][:]]
@@ -96,7 +99,25 @@ def store_first_chunks(store: Path, raw: list[Path], policy, env) -> dict:
         bottles.append(env.bottle_position())
     actions = policy.unnormalize_actions(torch.from_numpy(normalized)).numpy()
     return {"actions": actions, "bottle": np.array(bottles), "success": np.array([outcomes[e] == "success" for e in episode]),
-            "split": split, "scene": scene}
+            "split": split, "scene": scene, "tokens": tokens}
+
+
+def token_perception(tokens: np.ndarray, bottle_xy: np.ndarray, scene: np.ndarray, held_out: int = 60) -> dict:
+    """Ridge regression tokens -> bottle xy, one row per scene, `held_out` scenes scored (median error, cm)."""
+    _, first_of_scene = np.unique(scene, return_index=True)
+    x, y = tokens[first_of_scene].reshape(len(first_of_scene), -1), bottle_xy[first_of_scene]
+    order = np.random.default_rng(0).permutation(len(x))
+    test, train = order[:held_out], order[held_out:]
+    mu, sd = x[train].mean(0), x[train].std(0) + 1e-6
+    x = (x - mu) / sd
+    out = {"scenes_train": int(len(train)), "scenes_test": int(len(test)),
+           "error_cm_predicting_mean": float(np.median(np.linalg.norm(y[test] - y[train].mean(0), axis=1)) * 100)}
+    for lam in (10.0, 100.0, 1000.0):
+        a = x[train]
+        w = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ (y[train] - y[train].mean(0)))
+        err = np.linalg.norm(x[test] @ w + y[train].mean(0) - y[test], axis=1) * 100
+        out[f"ridge_{lam:g}_median_error_cm"] = float(np.median(err))
+    return out
 
 
 def kinematic_features(env, actions: np.ndarray, bottle: np.ndarray) -> np.ndarray:
@@ -184,6 +205,8 @@ def main() -> None:
                       "pair_accuracy_mean": float(np.mean([r["pair_accuracy"] for r in runs])),
                       "pair_accuracy_std": float(np.std([r["pair_accuracy"] for r in runs])),
                       "pick_mean": float(np.mean([r["pick"] for r in runs])), "runs": runs})
+    if data["tokens"] is not None:
+        report["token_perception"] = token_perception(data["tokens"], data["bottle"][:, :2], data["scene"])
     report["privileged_kinematic_classifier"] = {"chunk_store": str(args.chunks), "fk_steps": [s + 1 for s in FK_STEPS], "curve": curve}
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -198,6 +221,10 @@ def main() -> None:
     for c in curve:
         print(f"  {c['scenes']:4d} scenes ({c['scenes_with_both_outcomes']} with both outcomes), {c['first_chunks']:5d} first chunks: "
               f"pair accuracy {c['pair_accuracy_mean']:.3f} +- {c['pair_accuracy_std']:.3f}, pick {c['pick_mean']:.3f}")
+    if "token_perception" in report:
+        t = report["token_perception"]
+        print(f"visual tokens -> bottle xy (ridge, {t['scenes_test']} held-out scenes): median error "
+              f"{min(v for k, v in t.items() if k.startswith('ridge')):.2f} cm (predicting the mean: {t['error_cm_predicting_mean']:.2f} cm)")
     print(f"-> {args.out / 'first_chunk_diagnosis.json'}")
 
 
