@@ -82,11 +82,13 @@ def main() -> None:
     from qgf_core.critic import critic_identity, load_critic
     from qgf_core.guidance import GuidanceConfig
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
-    from qgf_core.rollouts.recorder import (SIM_ACTION_NAMES, SIM_CAMERAS, SIM_STATE_NAMES, RecordConfig, SimEmbodiment,
-                                            record_session)
+    from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
+    from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
+    from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
     work = Path(tempfile.mkdtemp(prefix="qgf-bench-record-"))
     policy, policy_name = load_policy_for_bench(args.policy, work)

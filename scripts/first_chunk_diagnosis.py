@@ -47,7 +47,7 @@ def pick_success(groups: list[tuple[np.ndarray, np.ndarray]]) -> float:
     return float(np.mean([success[int(np.argmax(score))] for score, success in groups]))
 
 
-def truth_chunks(truth: dict, prober, config) -> list[dict]:
+def truth_chunks(truth: dict, prober, config, tick=lambda: None) -> list[dict]:
     """Per truth state: its candidate chunks (robot units), outcomes, bottle position and the scene after each chunk."""
     from qgf_core.probe.probe import _CHUNK_NOISE, chunk_digest, derive_seed
 
@@ -68,35 +68,41 @@ def truth_chunks(truth: dict, prober, config) -> list[dict]:
                           "bottle_pushed": float(np.linalg.norm(now - bottle))})
         states.append({"actions": actions, "bottle": bottle, "after": after,
                        "success": np.array([np.mean([r == "success" for r in o]) > 0.5 for o in st["outcomes"]])})  # majority of its rollouts
+        tick()
     return states
 
 
 def store_first_chunks(store: Path, raw: list[Path], policy, env) -> dict:
     """First chunks of the chunk store (robot units), their scene's bottle position, outcome, split and scene seed."""
-    import h5py
     import torch
 
-    with h5py.File(store, "r") as f:
-        frame_index = f["frames/frame_index"][:][f["chunks/frame"][:]]
-        first = np.where(frame_index == 0)[0]
+    from qgf_core.chunks.store import open_store
+
+    with open_store(store) as chunk_store:  # schema-checked; one sentence if it is not a chunk store
+        f = chunk_store.f
+        frame = f["chunks/frame"][:]
+        first = np.flatnonzero(f["frames/frame_index"][:][frame] == 0)
         episode = f["chunks/episode"][:][first]
         split = f["chunks/split"][:][first]
         normalized = f["chunks/actions"][first]
-        tokens = f["tokens"][first].astype(np.float32) if "tokens" in f else None
+        tokens = chunk_store.tokens(frame[first]).astype(np.float32) if chunk_store.has_tokens else None  # per /frames row
         names = [n.decode() if isinstance(n, bytes) else n for n in f["episodes/dataset"][:]]
         indices = f["episodes/episode_index"][:]
         outcomes = [o.decode() if isinstance(o, bytes) else o for o in f["episodes/outcome"][:]]
+    from qgf_core.rollouts.session import SESSION_FILE, read_session
+
     seeds: dict[str, dict[int, int]] = {}
     for name in sorted(set(names)):
-        path = next((r / name / "qgf_session.json" for r in raw if (r / name / "qgf_session.json").exists()), None)
-        if path is None:
+        root = next((r / name for r in raw if (r / name / SESSION_FILE).exists()), None)
+        if root is None:
             raise SystemExit(f"session {name!r} of the chunk store is in none of --raw {[str(r) for r in raw]}")
-        seeds[name] = {e["episode_index"]: e["seed"] for e in json.loads(path.read_text())["episodes"]}
+        seeds[name] = {e.episode_index: e.seed for e in read_session(root).episodes}
     scene = np.array([seeds[names[e]][int(indices[e])] for e in episode])
-    bottles = []
-    for s in scene:
+    bottle_of: dict[int, np.ndarray] = {}
+    for s in np.unique(scene):  # a repeated scene is reset once
         env.reset(seed=int(s))
-        bottles.append(env.bottle_position())
+        bottle_of[int(s)] = env.bottle_position()
+    bottles = [bottle_of[int(s)] for s in scene]
     actions = policy.unnormalize_actions(torch.from_numpy(normalized)).numpy()
     return {"actions": actions, "bottle": np.array(bottles), "success": np.array([outcomes[e] == "success" for e in episode]),
             "split": split, "scene": scene, "tokens": tokens}
@@ -158,18 +164,23 @@ def main() -> None:
 
     from qgf_core.policy import load_policy
     from qgf_core.probe.configuration_probe import ProbeConfig
-    from qgf_core.probe.probe import Prober, Setup
-    from qgf_core.probe.probe import read_probe_result
+    from qgf_core.probe.probe import Prober, plan_states, read_probe_result
+
+    from qgf_core.chunks.store import open_store
 
     truth = read_probe_result(args.truth)
+    open_store(args.chunks).close()  # a bad store fails now, not after the truth chunks
     config = ProbeConfig(**{k: v for k, v in truth["config"].items() if k in ProbeConfig.__dataclass_fields__})
     if config.at != "start" or config.session is not None:
         raise SystemExit(f"{args.truth} is not a probe of fresh start states (--at start --seed); this diagnosis needs one.")
     policy = load_policy(config.policy)
-    setup = Setup(timeout_s=float(config.timeout_s or 180.0), image_size=config.image_size, distractor=config.distractor,
-                  fps=15, task="put the water bottle into the box", source={})
+    setup, _ = plan_states(config)  # the probe's own setup for fresh seeded states
     prober = Prober(config, setup, policy=policy)
-    states = truth_chunks(truth, prober, config)
+    from qgf_core.progress import progress
+
+    with progress() as bar:
+        task = bar.add_task("truth chunks", total=len(truth["states"]), info="")
+        states = truth_chunks(truth, prober, config, tick=lambda: bar.advance(task))
     report: dict = {"truth": str(args.truth), "states": len(states),
                     "states_with_both_outcomes": int(sum(s["success"].any() and not s["success"].all() for s in states)),
                     "random_pick": float(np.mean([s["success"].mean() for s in states])),
@@ -192,6 +203,9 @@ def main() -> None:
     train = data["split"] == 0
     scenes = np.random.default_rng(0).permutation(np.unique(data["scene"][train]))
     curve = []
+    bar = progress()
+    bar.start()
+    fits = bar.add_task("classifiers", total=3 * args.seeds, info="")
     for fraction in (0.25, 0.5, 1.0):
         keep = set(scenes[: max(1, int(round(len(scenes) * fraction)))].tolist())
         rows = train & np.isin(data["scene"], list(keep))
@@ -200,6 +214,7 @@ def main() -> None:
             score = train_classifier(x[rows], data["success"][rows], seed)
             groups = [(score(q), s["success"]) for q, s in zip(xt_states, states)]
             runs.append({"pair_accuracy": pair_accuracy(groups)[0], "pick": pick_success(groups)})
+            bar.advance(fits)
         curve.append({"scenes": len(keep), "first_chunks": int(rows.sum()), "scenes_with_both_outcomes":
                       int(sum(data["success"][data["scene"] == s].any() and not data["success"][data["scene"] == s].all() for s in keep)),
                       "pair_accuracy_mean": float(np.mean([r["pair_accuracy"] for r in runs])),
@@ -207,6 +222,7 @@ def main() -> None:
                       "pick_mean": float(np.mean([r["pick"] for r in runs])), "runs": runs})
     if data["tokens"] is not None:
         report["token_perception"] = token_perception(data["tokens"], data["bottle"][:, :2], data["scene"])
+    bar.stop()
     report["privileged_kinematic_classifier"] = {"chunk_store": str(args.chunks), "fk_steps": [s + 1 for s in FK_STEPS], "curve": curve}
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -229,4 +245,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from qgf_core.errors import QGFError
+
+    try:
+        main()
+    except QGFError as exc:  # a bad --truth / --chunks file: one sentence, no traceback
+        raise SystemExit(f"Error: {exc}") from None

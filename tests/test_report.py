@@ -303,7 +303,10 @@ def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):
     """Sessions written by the real recording loop (simulator, dataset, session, labels): their seeds pair them."""
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
     from qgf_core.rollouts.labels import set_label
-    from qgf_core.rollouts.recorder import SIM_ACTION_NAMES, SIM_CAMERAS, SIM_STATE_NAMES, RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
+    from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
+    from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
+    from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
     from qgf_core.rollouts.session import read_session
     from qgf_core.rollouts.sources import ChunkOutput
     from qgf_core.sim import BottleToBoxEnv, SimConfig

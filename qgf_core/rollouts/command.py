@@ -11,9 +11,11 @@ from typing import Any, Callable
 
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
-from qgf_core.rollouts.recorder import (SIM_ACTION_NAMES, SIM_CAMERAS, SIM_STATE_NAMES, RecordConfig, SessionProgress,
-                                        SimEmbodiment, episode_seed, record_session)
+from qgf_core.rollouts.recorder import RecordConfig, SessionProgress, SimEmbodiment, episode_seed, record_session
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
+from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
+from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
+from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
 
 # Fields of a session that must agree when --resume appends to it (field, how to name it to the user).

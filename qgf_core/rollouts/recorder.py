@@ -30,9 +30,6 @@ from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import set_label
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
-from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
-from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
-from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 from qgf_core.sim.configuration_sim import TASK
 
 GUIDANCE_LOG = "qgf_guidance.json"  # per-chunk guidance diagnostics beside the dataset
