@@ -63,6 +63,9 @@ def headline(r: dict) -> list[tuple[str, str]]:
             rows.append((f"train examples/s, paper critic, tokens {shape}", _fmt(res.get("examples_per_s"), "", 2)))
     for name, res in (_get(r, "serve", "results") or {}).items():
         rows.append((f"serve p50 / p95, {name}", f"{res['p50_ms']:.0f} / {res['p95_ms']:.0f} ms"))
+    for row in (_get(r, "save", "rows") or [])[-1:]:
+        rows.append((f"episode reopen at {row['episodes']} episodes, cached / lerobot",
+                     f"{1000 * row['cached_reopen_s']:.0f} / {1000 * row['lerobot_reopen_s']:.0f} ms"))
     rows.append(("serve guided / frozen p50", _fmt(_get(r, "serve", "ratios", "guided_over_frozen_p50"), "x")))
     return rows
 
@@ -76,6 +79,7 @@ def main() -> None:
         "guidance": run("bench_guidance.py", "--reps-tiny", "3" if args.quick else "10", *(["--skip-full"] if args.quick else ["--reps-full", "2"])),
         "sim": run("bench_sim.py", "--episodes", "5" if args.quick else "50", "--compare-episodes", "0" if args.quick else "3"),
         "record": run("bench_record.py", "--episodes", "2" if args.quick else "4"),
+        "save": run("bench_save.py", "--episodes", "50" if args.quick else "200", "--every", "50"),
         "chunks": run("bench_chunks.py", "--images", "sim"),
         "train": run("bench_train.py", "--steps", "3" if args.quick else "20", "--threads", "1"),
         "serve": run("bench_serve.py", "--requests", "5" if args.quick else "20"),

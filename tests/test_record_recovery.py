@@ -487,3 +487,29 @@ def test_align_refuses_a_torn_or_live_recording_and_touches_nothing(rec, tmp_pat
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_episode_metadata_cache_reads_what_lerobot_reads(rec):
+    """The writer's reopen reads only new or rewritten metadata files, and gives lerobot's own table."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.io_utils import load_episodes
+
+    from qgf_core.rollouts.dataset import EpisodeMetadataCache
+
+    cache = EpisodeMetadataCache()
+    first = cache(rec)
+    expected = load_episodes(rec)
+    assert len(first) == len(LENGTHS) and first.features == expected.features
+    assert first.to_list() == expected.to_list()
+    files = sorted((rec / "meta" / "episodes").glob("*/*.parquet"))
+    assert len(files) == len(LENGTHS)  # one file per saved episode (what makes the cache pay)
+    # A rollback rewrites the last file: it is read again, the others are not.
+    last = pq.read_table(files[-1])
+    pq.write_table(last.set_column(last.schema.get_field_index("length"), "length", [[999]]), files[-1])
+    read = []
+    real_read = pq.read_table
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pq, "read_table", lambda path, **kw: read.append(Path(path)) or real_read(path, **kw))
+        again = cache(rec)
+    assert read == [files[-1]]
+    assert again["length"] == [*LENGTHS[:-1], 999] == load_episodes(rec)["length"]

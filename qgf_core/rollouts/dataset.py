@@ -9,7 +9,10 @@ lerobot 0.6.1 keeps one parquet writer open across episodes and writes the parqu
 buffered episode metadata only in `finalize()`: a killed process would leave every episode of the
 session unreadable. `RolloutWriter` therefore finalizes after every saved episode and reopens the
 dataset with `LeRobotDataset.resume` for the next one (one parquet file per episode, which lerobot
-reads as any other multi-file dataset), so a kill loses at most the episode in progress. What a kill
+reads as any other multi-file dataset), so a kill loses at most the episode in progress. lerobot's
+reopen reads every episode's metadata file through `datasets` (and caches a new arrow copy of all of
+them each time), which made each save O(episodes so far) in time and disk; `EpisodeMetadataCache`
+gives it the same table from the files it already read plus the one new file. What a kill
 in the middle of saving leaves behind is rolled back by `qgf_core.rollouts.recovery` on the next open;
 the writer holds the recording lock that keeps other processes from "repairing" an episode it is
 still writing, and keeps a backup of info.json as of the last complete episode.
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import logging
 import shutil
@@ -184,6 +188,47 @@ def _disk_full(root: Path, margin: int = 64 * 1024) -> bool:
         return False
 
 
+class EpisodeMetadataCache:
+    """lerobot's `load_episodes(root)` for a session this process is appending to, read incrementally.
+
+    The writer adds one `meta/episodes` parquet file per saved episode; each file read before is kept
+    (keyed by its size and mtime, so a file rewritten by a rollback is read again). The result equals
+    lerobot's own (same rows, columns and features, `stats/*` left out as lerobot leaves them out);
+    anything unexpected falls back to lerobot's loader.
+    """
+
+    def __init__(self) -> None:
+        self._tables: dict[Path, tuple[tuple[int, int], Any]] = {}
+
+    def __call__(self, root: Path):
+        import datasets
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        from lerobot.datasets.io_utils import load_episodes
+        from lerobot.datasets.utils import EPISODES_DIR
+
+        try:
+            paths = sorted((Path(root) / EPISODES_DIR).glob("*/*.parquet"))
+            tables = []
+            for path in paths:
+                stat = path.stat()
+                key = (stat.st_size, stat.st_mtime_ns)
+                cached = self._tables.get(path)
+                if cached is None or cached[0] != key:
+                    names = [n for n in pq.read_schema(path).names if not n.startswith("stats/")]
+                    cached = self._tables[path] = (key, pq.read_table(path, columns=names))
+                tables.append(cached[1])
+            for gone in set(self._tables) - set(paths):
+                del self._tables[gone]
+            names = tables[0].schema.names
+            # datasets would otherwise fingerprint the table by pickling all of it: O(episodes) again.
+            fingerprint = hashlib.sha256(repr([(str(p), self._tables[p][0]) for p in paths]).encode()).hexdigest()[:16]
+            return datasets.Dataset(pa.concat_tables([table.select(names) for table in tables]), fingerprint=fingerprint)
+        except Exception:  # noqa: BLE001 - an odd layout is lerobot's to read (and to explain)
+            self._tables.clear()
+            return load_episodes(root)
+
+
 def _let_go(root: Path, handler: logging.Handler) -> None:
     from qgf_core.rollouts.recovery import release_lock
 
@@ -213,6 +258,7 @@ class RolloutWriter:
         self.repo_id = repo_id_for(self.root)
         self.features = features
         self._dataset: LeRobotDataset | None = None
+        self._episode_metadata = EpisodeMetadataCache()
         self._zeros_chunk = np.zeros(features["chunk.actions"]["shape"], dtype=np.float32)
         self._image_errors = _ImageWriteErrors()
         logging.getLogger(IMAGE_WRITER_LOGGER).addHandler(self._image_errors)
@@ -258,9 +304,14 @@ class RolloutWriter:
 
     def _open(self):
         if self._dataset is None:
+            from unittest import mock
+
+            from lerobot.datasets import dataset_metadata
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-            self._dataset = LeRobotDataset.resume(self.repo_id, root=self.root, video_backend="pyav")
+            # Only for this call: lerobot's metadata reads the episodes through our cache.
+            with mock.patch.object(dataset_metadata, "load_episodes", self._episode_metadata):
+                self._dataset = LeRobotDataset.resume(self.repo_id, root=self.root, video_backend="pyav")
         return self._dataset
 
     def _remove_unsaved_frames(self) -> None:
