@@ -13,7 +13,7 @@ QGF=${QGF:-.venv/bin/qgf}
 WORKERS=${WORKERS:-$(nproc)}
 CRITIC_EPISODES=${CRITIC_EPISODES:-2800}    # frozen-policy rollouts for the critic (the third pass's scale: ~90 min on 2 cores)
 SCENE_REPEATS=${SCENE_REPEATS:-8}           # noise draws per critic scene (contrast between chunks of one scene)
-SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most this many (a kill or a crash costs one session at most)
+SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most this many episodes (each its own seed range)
 CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no success took over 16.4 s in 387 measured episodes)
 EVAL_EPISODES=${EVAL_EPISODES:-200}         # per condition, held-out paired seeds 100000..
 TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1}  # the shipped critic's setting; TRAIN_ARGS="" for none, or "--preset paper"
