@@ -99,3 +99,31 @@ def test_no_critics_and_bad_format(tmp_path):
     assert empty.exit_code == 0 and "No critics under" in empty.output
     bad = CliRunner().invoke(app, ["critics", "--data-dir", str(tmp_path), "--format", "xml"])
     assert isinstance(bad.exception, QGFError) and "--format" in str(bad.exception)
+
+
+def test_critics_scored_on_one_held_out_store(data, tmp_path):
+    """--on measures every ready critic on the same store's validation episodes (exactly what `qgf train`
+    measures on its own), leaves unfinished ones and critics of another policy unscored, and writes nothing."""
+    from chunk_store_factory import make_chunk_store
+
+    from qgf_cli.main import app
+    from qgf_core.critic.quality import critic_quality
+
+    held_out = make_chunk_store(tmp_path / "held_out.h5", episodes=8, token_shape=(8, 16), scene_repeats=2, val_every=2, seed=5)
+    before = (data / "critics" / "new" / "config.json").read_text()
+    result = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(held_out), "--format", "json"])
+    assert result.exit_code == 0, result.output
+    critics = {c["name"]: c for c in json.loads(result.stdout)["critics"]}
+    for name in ("new", "old"):
+        expected = {k: v for k, v in critic_quality(data / "critics" / name, held_out).items() if k != "_plot"}
+        assert critics[name]["quality"] == pytest.approx(expected, nan_ok=True)
+        assert critics[name]["quality"]["same_obs_groups"] == 2  # the store's 2 validation scenes, not the critic's own
+    assert critics["new"]["quality"] != QUALITY and critics["killed"]["quality"] == {} and critics["running"]["quality"] == {}
+    assert (data / "critics" / "new" / "config.json").read_text() == before
+
+    other = make_chunk_store(tmp_path / "other.h5", episodes=4, token_shape=(8, 16), policy={**POLICY, "fingerprint": "ffffffffffffffff"})
+    mismatch = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(other), "--format", "json"])
+    statuses = {c["name"]: c["status"] for c in json.loads(mismatch.stdout)["critics"]}
+    assert "not scored: trained for policy 0123456789abcdef" in statuses["new"] and "ffffffffffffffff" in statuses["new"]
+    missing = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(tmp_path / "nope.h5")])
+    assert missing.exit_code != 0 and "does not exist" in str(missing.exception)

@@ -18,6 +18,11 @@ def command(
         typer.Argument(help="Folder holding critic directories (default: data/critics).", show_default=False),
     ] = None,
     fmt: Annotated[str, typer.Option("--format", help="Output: table, markdown or json.")] = "table",
+    on: Annotated[
+        Optional[Path],
+        typer.Option("--on", help="Measure every critic's figures afresh on this chunk store's validation episodes "
+                     "(the same held-out episodes for all; nothing is written).", show_default=False),
+    ] = None,
     data_dir: DataDirOpt = None,
 ) -> None:
     """List the critics side by side: created, policy, selected epoch/step, validation TD loss, and every figure
@@ -28,12 +33,13 @@ def command(
 
     Example: [bold]qgf critics[/bold]
     Example: [bold]qgf critics --format markdown > critics.md[/bold]
+    Example: [bold]qgf critics --on data/heldout.h5[/bold]   (a store from `qgf align NEW_SESSIONS --val-episodes N-1` + `qgf extract`)
     """
     import sys
 
     from rich.console import Console
 
-    from qgf_core.critic.listing import list_critics, table_renderable, to_json, to_markdown
+    from qgf_core.critic.listing import list_critics, score_on, table_renderable, to_json, to_markdown
     from qgf_core.errors import QGFError
     from qgf_core.paths import critics_dir
 
@@ -43,6 +49,9 @@ def command(
     if directory is not None and not Path(directory).is_dir():
         raise QGFError(f"{directory} is not a directory; pass the folder that holds critic directories (default: data/critics).")
     entries = list_critics(directory=base)
+    if on is not None and entries:
+        err = Console(stderr=True)
+        entries = score_on(entries, on, say=lambda line: err.print(line, style="dim"))
     if fmt == "json":
         typer.echo(to_json(entries), nl=False)
         return
@@ -54,5 +63,6 @@ def command(
         return
     console = Console(width=None if sys.stdout.isatty() else 200)
     ready = sum(e.finished for e in entries)
-    console.print(table_renderable(entries, f"Critics in {base} (newest first; {ready} ready, {len(entries) - ready} unfinished)"))
+    where = f", scored on the validation episodes of {on}" if on is not None else ""
+    console.print(table_renderable(entries, f"Critics in {base} (newest first; {ready} ready, {len(entries) - ready} unfinished{where})"))
     console.print(f"Use one with --critic {base}/<name> (record, serve, probe); --critic latest picks the newest ready one.", style="dim")

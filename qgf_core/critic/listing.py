@@ -4,7 +4,8 @@ Reads only each directory's config.json (no torch). A directory is listed as unf
 model.safetensors or no config.json, or when its config says `"finished": false` (a training run that
 has not ended; `--critic latest` skips those). Every number under config.json's "quality" dict (what
 `qgf train` measures on the validation episodes: AUROC, calibration, action spread, ...) gets a
-column, whatever its keys; a critic without one shows "–".
+column, whatever its keys; a critic without one shows "–". `score_on` replaces those figures by the same
+ones measured on one chunk store for every critic (torch), so critics trained on different data compare.
 """
 
 from __future__ import annotations
@@ -104,6 +105,37 @@ def list_critics(data_dir: str | os.PathLike | None = None, directory: str | os.
     return sorted(entries, key=lambda e: (e.sort_time, e.name), reverse=True)
 
 
+def score_on(entries: list[CriticEntry], chunk_file: str | os.PathLike, *, device: str = "cpu", say=None) -> list[CriticEntry]:
+    """The entries with `quality` measured afresh on the validation episodes of `chunk_file` (nothing is written).
+
+    Each critic's own figures come from its own store's validation split, so critics trained on different
+    data are scored on different episodes; a store aligned from sessions none of them saw (for example with
+    `qgf align ... --val-episodes N-1`) puts them on the same ones. Unfinished critics and critics of
+    another policy than the store's are listed without figures, with the reason.
+    """
+    from dataclasses import replace
+
+    from qgf_core.chunks.store import open_store
+    from qgf_core.critic.quality import critic_quality
+
+    with open_store(chunk_file) as store:
+        wanted = store.policy.get("fingerprint")
+    out = []
+    for e in entries:
+        if not e.finished:
+            out.append(replace(e, quality={}))
+        elif e.policy_fingerprint != wanted:
+            out.append(replace(e, quality={}, finished=False,
+                               status=f"not scored: trained for policy {e.policy_fingerprint}, {Path(chunk_file).name} holds {wanted}"))
+        else:
+            if say is not None:
+                say(f"scoring {e.name} on {chunk_file}")
+            figures = critic_quality(e.path, chunk_file, device=device)
+            figures.pop("_plot", None)
+            out.append(replace(e, quality=_numbers(figures)))
+    return out
+
+
 def quality_keys(entries: list[CriticEntry]) -> list[str]:
     """The union of quality keys, in the order they first appear (newest critic first)."""
     keys: list[str] = []
@@ -167,4 +199,4 @@ def table_renderable(entries: list[CriticEntry], title: str):
     return t
 
 
-__all__ = ["CriticEntry", "list_critics", "quality_keys", "read_entry", "rows", "to_json", "to_markdown", "table_renderable"]
+__all__ = ["CriticEntry", "list_critics", "quality_keys", "read_entry", "rows", "score_on", "to_json", "to_markdown", "table_renderable"]
