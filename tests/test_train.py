@@ -261,6 +261,20 @@ def test_step_budget_validates_every_n_steps_and_keeps_the_lowest_return_loss(st
     assert config["finished"] is True and config["selected_step"] == result.curves[result.selected_epoch - 1]["step"]
 
 
+def test_select_by_last_keeps_the_end_of_the_budget_whatever_the_validation_loss(store, tmp_path, monkeypatch):
+    fixed = iter([0.1, 0.5, 0.9])  # a validation curve that only gets worse: "return" would keep round 1
+    monkeypatch.setattr(trainer, "validation_return_loss", lambda *a, **k: next(fixed))
+    iql = IQLConfig(steps=6, eval_every=2, batch_size=4, select_by="last", target="mc")
+    result = train_critic(store, tmp_path / "critics" / "last", tmp_path / "runs" / "last", MLP, iql, device="cpu", show_progress=False)
+    assert result.selected_epoch == 3 and result.val_td_loss == 0.9
+    monkeypatch.undo()
+    whole = train_critic(store, tmp_path / "critics" / "all", tmp_path / "runs" / "all", MLP,
+                         IQLConfig(steps=6, eval_every=6, batch_size=4, select_by="return", target="mc"), device="cpu", show_progress=False)
+    deployed, final = _weights(result.critic_dir), _weights(whole.critic_dir)  # the same seed's weights after all 6 steps
+    assert all(torch.equal(deployed[k], final[k]) for k in final)
+    assert json.loads((result.critic_dir / "config.json").read_text())["selected_step"] == 6
+
+
 def test_monte_carlo_target_regresses_q_on_the_return_without_a_value_model(store, tmp_path):
     iql = IQLConfig(steps=4, eval_every=2, batch_size=4, target="mc", select_by="return", lr=1e-2)
     result = train_critic(store, tmp_path / "critics" / "mc", tmp_path / "runs" / "mc", MLP, iql, device="cpu", show_progress=False)

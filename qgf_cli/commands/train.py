@@ -30,7 +30,7 @@ def command(
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help=f"Passes over the training split, when no step budget is set {_FROM_PRESET}.", show_default=False)] = None,
     eval_every: Annotated[Optional[int], typer.Option("--eval-every", min=1, help="With --steps: validate (and maybe keep) every N steps (default: steps / 20).", show_default=False)] = None,
     target: Annotated[Optional[str], typer.Option("--target", help=f"Q's regression target: iql (bootstrapped, the paper) or mc (the episode's Monte-Carlo return) {_FROM_PRESET}.", show_default=False)] = None,
-    select_by: Annotated[Optional[str], typer.Option("--select-by", help=f"Keep the checkpoint with the lowest validation td loss (paper) or return loss (cannot keep an offset critic) {_FROM_PRESET}.", show_default=False)] = None,
+    select_by: Annotated[Optional[str], typer.Option("--select-by", help=f"Keep the checkpoint with the lowest validation td loss (paper) or return loss (cannot keep an offset critic), or the last one {_FROM_PRESET}.", show_default=False)] = None,
     contrast_weight: Annotated[Optional[float], typer.Option("--contrast-weight", min=0.0, help=f"With --target mc: weight of the loss on Q differences between chunks drawn from one observation (needs --scene-repeats data) {_FROM_PRESET}.", show_default=False)] = None,
     contrast_pairs: Annotated[Optional[int], typer.Option("--contrast-pairs", min=1, help="Same-observation chunk pairs per step for --contrast-weight.", show_default=False)] = None,
     members: Annotated[Optional[int], typer.Option("--members", min=1, help="K independently seeded critics, deployed as one K-headed critic.", show_default=False)] = None,
@@ -117,7 +117,9 @@ def command(
         return
     console.print(
         f"[green]Critic {result.critic_dir}[/green]: {'round' if iql.steps else 'epoch'} {result.selected_epoch} kept "
-        f"(selected by validation {iql.select_by} loss {result.val_td_loss:.5f}), {result.examples_per_s:.0f} training examples/s."
+        + (f"(the last; validation return loss {result.val_td_loss:.5f})" if iql.select_by == "last" else
+           f"(selected by validation {iql.select_by} loss {result.val_td_loss:.5f})")
+        + f", {result.examples_per_s:.0f} training examples/s."
     )
     if quality:
         from qgf_core.critic.quality import measure_and_save

@@ -23,7 +23,7 @@ from qgf_core.errors import QGFError
 
 ARCHITECTURES = ("transformer", "mlp")
 TARGETS = ("iql", "mc")
-SELECTIONS = ("td", "return")
+SELECTIONS = ("td", "return", "last")
 
 
 @dataclass
@@ -71,7 +71,7 @@ class IQLConfig:
     steps: int | None = None  # training budget in optimizer steps per member (overrides epochs); None: epochs
     eval_every: int | None = None  # with `steps`: validate (and maybe keep) every this many steps; None: steps // 20
     target: str = "iql"  # "iql": bootstrapped IQL TD target (the paper); "mc": Monte-Carlo return of the episode
-    select_by: str = "td"  # keep the checkpoint with the lowest validation "td" loss (paper) or "return" loss (MSE to the realized return)
+    select_by: str = "td"  # keep the checkpoint with the lowest validation "td" loss (paper) or "return" loss (MSE to the realized return), or the "last" one
     contrast_weight: float = 0.0  # weight of the same-observation contrast loss (mc target): chunks drawn from one observation, ranked by their returns
     contrast_pairs: int = 32  # same-observation chunk pairs per step for that loss
     members: int = 1  # K independently seeded critics (each with its own V), deployed as one K-headed critic

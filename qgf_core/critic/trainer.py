@@ -529,8 +529,10 @@ def train_critic(
             curves.append(row)
             examples, train_seconds = examples + round_examples, train_seconds + train_time
 
-            score = return_loss if iql.select_by == "return" else td_loss
-            improved = score < best_loss
+            score = td_loss if iql.select_by == "td" else return_loss
+            # "last": a flat, noisy validation loss would pick a round by chance (and, with the contrast loss,
+            # often an early one that does not rank chunks yet); keep the end of the budget instead.
+            improved = score < best_loss or iql.select_by == "last"
             if improved:
                 best_epoch, best_loss = rnd, score
             if main:
