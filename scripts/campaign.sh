@@ -11,12 +11,12 @@ set -euo pipefail
 D=${1:-data/campaign}
 QGF=${QGF:-.venv/bin/qgf}
 WORKERS=${WORKERS:-$(nproc)}
-CRITIC_EPISODES=${CRITIC_EPISODES:-2800}    # frozen-policy rollouts for the critic (the third pass's scale: ~90 min on 2 cores)
+CRITIC_EPISODES=${CRITIC_EPISODES:-5200}    # frozen-policy rollouts for the critic (the fourth pass's scale: ~95 min on 2 cores)
 SCENE_REPEATS=${SCENE_REPEATS:-8}           # noise draws per critic scene (contrast between chunks of one scene)
 SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most this many episodes (each its own seed range)
 CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no success took over 16.4 s in 387 measured episodes)
 EVAL_EPISODES=${EVAL_EPISODES:-200}         # per condition, held-out paired seeds 100000..
-TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1}  # the shipped critic's setting; TRAIN_ARGS="" for none, or "--preset paper"
+TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1 --steps 6000 --select-by last}  # the shipped critic's setting; TRAIN_ARGS="" for the sim preset, or "--preset paper"
 CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon8-rerank"}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
 
