@@ -13,6 +13,9 @@ exactly; "sim" is the default, chosen by measurement on the built-in simulator (
 |              |                    |                         | failures, 1.7x the action spread, same AUROC         |
 | budget       | 20 epochs          | 3000 steps of 64        | an offset / reward signal needs steps, not epochs    |
 | selection    | val TD loss        | val return loss         | TD loss is nearly blind to a shared offset           |
+
+With the contrast loss on large scene-repeat data the validation return loss goes flat and noisy, and
+`select_by="last"` (the shipped critic's setting) ranked chunks better on held-out scenes (fourth pass).
 """
 
 from __future__ import annotations
