@@ -17,7 +17,7 @@ SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most
 CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no success took over 16.4 s in 387 measured episodes)
 EVAL_EPISODES=${EVAL_EPISODES:-200}         # per condition, held-out paired seeds 100000..
 TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1 --steps 6000 --select-by last}  # the shipped critic's setting; TRAIN_ARGS="" for the sim preset, or "--preset paper"
-CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon8-rerank"}
+CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon8-rerank bon16-rerank"}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
 
 run() { echo "+ qgf $*" >&2; $QGF "$@"; }

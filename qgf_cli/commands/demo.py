@@ -67,11 +67,13 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
                           *(["--critic", "latest", "--beta", "2"] if guided else [])])
     from qgf_core.paths import shipped_critic_dir
 
-    # The shipped critic belongs to the shipped policy: evaluated only when the demo runs that policy.
+    # The shipped critic belongs to the shipped policy: evaluated only when the demo runs that policy, in the
+    # configuration that measured best with it (best-of-16 re-ranking, docs/results.md).
     if plan.shipped_critic and "--policy" not in extra_record and (shipped_critic_dir() / "config.json").exists():
         names.append("eval-shipped-critic")
         steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", "eval-shipped-critic", "--condition",
-                      "shipped-critic", "--critic", "shipped", "--seed", str(plan.eval_seed), *t, *d, *extra_record])
+                      "shipped-critic-bon16-rerank", "--critic", "shipped", "--best-of-n", "16", "--best-of-n-unguided",
+                      "--seed", str(plan.eval_seed), *t, *d, *extra_record])
     steps.append(["report", *[str(root / "raw" / n) for n in names], "--baseline", "baseline", *d])
     return steps
 
@@ -130,6 +132,7 @@ def command(
     console.print(
         f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
         "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
-        "result (200-episode paired conditions, seeds, commands, machine) is in docs/results.md; "
+        "result (best-of-16 re-ranking with the shipped critic: +9.0 points on 200 fresh paired seeds, McNemar "
+        "one-sided p = 0.0003; seeds, commands, machine) is in docs/results.md; "
         "scripts/campaign.sh reruns it."
     )
