@@ -124,6 +124,13 @@ def test_critics_scored_on_one_held_out_store(data, tmp_path):
     other = make_chunk_store(tmp_path / "other.h5", episodes=4, token_shape=(8, 16), policy={**POLICY, "fingerprint": "ffffffffffffffff"})
     mismatch = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(other), "--format", "json"])
     statuses = {c["name"]: c["status"] for c in json.loads(mismatch.stdout)["critics"]}
-    assert "not scored: trained for policy 0123456789abcdef" in statuses["new"] and "ffffffffffffffff" in statuses["new"]
+    assert "not scored on other.h5" in statuses["new"] and "0123456789abcdef" in statuses["new"] and "ffffffffffffffff" in statuses["new"]
+    grid = make_chunk_store(tmp_path / "grid.h5", episodes=4, token_shape=(4, 16))
+    statuses = {c["name"]: c["status"] for c in json.loads(CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(grid), "--format", "json"]).stdout)["critics"]}
+    assert "expects tokens (8, 16), the store holds (4, 16)" in statuses["new"]
+    for bad, words in ((make_chunk_store(tmp_path / "bare.h5", episodes=4, with_tokens=False), "qgf extract"),
+                       (make_chunk_store(tmp_path / "noval.h5", episodes=2, val_every=100), "no validation episodes")):
+        refused = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(bad)])
+        assert refused.exit_code != 0 and words in str(refused.exception)
     missing = CliRunner().invoke(app, ["critics", "--data-dir", str(data), "--on", str(tmp_path / "nope.h5")])
     assert missing.exit_code != 0 and "does not exist" in str(missing.exception)

@@ -116,23 +116,35 @@ def score_on(entries: list[CriticEntry], chunk_file: str | os.PathLike, *, devic
     from dataclasses import replace
 
     from qgf_core.chunks.store import open_store
+    from qgf_core.critic.artifact import check_compatible
     from qgf_core.critic.quality import critic_quality
+    from qgf_core.errors import IncompatibleCritic, QGFError
 
     with open_store(chunk_file) as store:
-        wanted = store.policy.get("fingerprint")
+        policy, token_form, token_shape = store.policy, store.token_form, store.token_shape
+        val_episodes = store.summary().val_episodes
+    if token_shape is None:
+        raise QGFError(f"{chunk_file} has no visual tokens (/tokens); run `qgf extract {chunk_file}` before scoring critics on it.")
+    if val_episodes == 0:
+        raise QGFError(f"{chunk_file} has no validation episodes to score critics on; align it with `qgf align ... --val-episodes N`.")
     out = []
     for e in entries:
         if not e.finished:
             out.append(replace(e, quality={}))
-        elif e.policy_fingerprint != wanted:
-            out.append(replace(e, quality={}, finished=False,
-                               status=f"not scored: trained for policy {e.policy_fingerprint}, {Path(chunk_file).name} holds {wanted}"))
-        else:
-            if say is not None:
-                say(f"scoring {e.name} on {chunk_file}")
-            figures = critic_quality(e.path, chunk_file, device=device)
-            figures.pop("_plot", None)
-            out.append(replace(e, quality=_numbers(figures)))
+            continue
+        try:  # the same checks as loading the critic for guidance, plus the token grid it was built for
+            config = json.loads((e.path / CONFIG).read_text())
+            check_compatible(config, e.name, policy, token_form)
+            if tuple(config.get("token_shape") or ()) != tuple(token_shape):
+                raise IncompatibleCritic(f"critic {e.name} expects tokens {tuple(config.get('token_shape') or ())}, the store holds {tuple(token_shape)}")
+        except IncompatibleCritic as exc:
+            out.append(replace(e, quality={}, finished=False, status=f"not scored on {Path(chunk_file).name}: {exc}"))
+            continue
+        if say is not None:
+            say(f"scoring {e.name} on {chunk_file}")
+        figures = critic_quality(e.path, chunk_file, device=device)
+        figures.pop("_plot", None)
+        out.append(replace(e, quality=_numbers(figures)))
     return out
 
 
