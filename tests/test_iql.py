@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-from qgf_core.critic.iql import IQLMember, expectile_loss, iql_step, soft_update, td_target
+from qgf_core.critic.iql import IQLMember, expectile_loss, iql_step, scheduled_lr, soft_update, td_target
 
 torch.set_num_threads(1)
 
@@ -21,6 +21,14 @@ def test_expectile_loss_matches_hand_computation():
     expected = (0.7 * 1.0 + 0.3 * 4.0 + 0.7 * 0.25 + 0.3 * 0.0) / 4
     assert expectile_loss(diff, 0.7).item() == pytest.approx(expected, abs=1e-7)
     assert expectile_loss(diff, 0.5).item() == pytest.approx(0.5 * (1 + 4 + 0.25) / 4, abs=1e-7)
+
+
+def test_cosine_schedule_anneals_from_the_base_rate_to_zero_and_constant_stays():
+    total = 10
+    cosine = [scheduled_lr(3e-4, step, total, "cosine") for step in range(total + 1)]
+    assert cosine[0] == pytest.approx(3e-4) and cosine[5] == pytest.approx(1.5e-4) and cosine[-1] == pytest.approx(0.0, abs=1e-12)
+    assert all(a > b for a, b in zip(cosine, cosine[1:]))
+    assert {scheduled_lr(3e-4, step, total, "constant") for step in range(total + 1)} == {3e-4}
 
 
 def test_td_target_matches_hand_computation():

@@ -275,6 +275,25 @@ def test_select_by_last_keeps_the_end_of_the_budget_whatever_the_validation_loss
     assert json.loads((result.critic_dir / "config.json").read_text())["selected_step"] == 6
 
 
+def test_cosine_schedule_sets_each_steps_learning_rate_from_the_budget(store, tmp_path, monkeypatch):
+    from qgf_core.critic import iql as iql_module
+
+    seen, real_step = [], iql_module.mc_step
+
+    def recording_step(member, batch, config, *rest):
+        seen.append((member.q_opt.param_groups[0]["lr"], member.v_opt.param_groups[0]["lr"]))
+        return real_step(member, batch, config, *rest)
+
+    monkeypatch.setattr(iql_module, "mc_step", recording_step)
+    iql = IQLConfig(steps=6, eval_every=3, batch_size=4, target="mc", select_by="last", lr=1e-3, lr_schedule="cosine")
+    result = train_critic(store, tmp_path / "critics" / "cos", tmp_path / "runs" / "cos", MLP, iql, device="cpu", show_progress=False)
+    assert [q for q, _ in seen] == [pytest.approx(iql_module.scheduled_lr(1e-3, s, 6, "cosine")) for s in range(6)]
+    assert all(q == v for q, v in seen) and seen[0][0] == pytest.approx(1e-3) and seen[-1][0] < 1e-4
+    assert json.loads((result.critic_dir / "config.json").read_text())["train"]["lr_schedule"] == "cosine"
+    with pytest.raises(QGFError, match="schedule"):
+        IQLConfig(lr_schedule="linear")
+
+
 def test_monte_carlo_target_regresses_q_on_the_return_without_a_value_model(store, tmp_path):
     iql = IQLConfig(steps=4, eval_every=2, batch_size=4, target="mc", select_by="return", lr=1e-2)
     result = train_critic(store, tmp_path / "critics" / "mc", tmp_path / "runs" / "mc", MLP, iql, device="cpu", show_progress=False)

@@ -39,6 +39,7 @@ def command(
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help=f"Chunk transitions per step (per process under accelerate) {_FROM_PRESET}.", show_default=False)] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="AdamW learning rate for the critic and the value model.", show_default=False)] = None,
     weight_decay: Annotated[Optional[float], typer.Option("--weight-decay", help="AdamW weight decay.", show_default=False)] = None,
+    lr_schedule: Annotated[Optional[str], typer.Option("--lr-schedule", help=f"Learning rate over the step budget: constant (the paper) or cosine (annealed to 0, so the last checkpoint has settled) {_FROM_PRESET}.", show_default=False)] = None,
     expectile: Annotated[Optional[float], typer.Option("--expectile", min=0.0, max=1.0, help="Expectile of the value loss: weight on delta > 0 (1 - it on delta <= 0).", show_default=False)] = None,
     discount: Annotated[Optional[float], typer.Option("--discount", min=0.0, max=1.0, help="Discount per chunk transition.", show_default=False)] = None,
     polyak: Annotated[Optional[float], typer.Option("--polyak", min=0.0, max=1.0, help="Target-critic Polyak coefficient per step.", show_default=False)] = None,
@@ -92,7 +93,7 @@ def command(
         architecture["dim_feedforward"] = 4 * dim_model  # the paper's ratio, kept when the width changes
     critic_config = replace(base_critic, **architecture)
     iql = replace(base_train, **given(
-        expectile=expectile, discount=discount, polyak=polyak, lr=lr, weight_decay=weight_decay, batch_size=batch_size,
+        expectile=expectile, discount=discount, polyak=polyak, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, batch_size=batch_size,
         grad_clip=grad_clip, epochs=epochs, steps=steps, eval_every=eval_every, target=target, select_by=select_by,
         members=members, seed=seed, num_workers=num_workers, contrast_weight=contrast_weight, contrast_pairs=contrast_pairs,
     ))

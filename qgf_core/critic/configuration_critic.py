@@ -16,6 +16,9 @@ exactly; "sim" is the default, chosen by measurement on the built-in simulator (
 
 With the contrast loss on large scene-repeat data the validation return loss goes flat and noisy, and
 `select_by="last"` (the shipped critic's setting) ranked chunks better on held-out scenes (fourth pass).
+`lr_schedule="cosine"` anneals the rate to 0 over the budget so that the last checkpoint has settled: on
+8,194 critic episodes it kept mean Q on the mean return (one constant-rate seed ended 0.07 above it) and
+ranked the same (fifth pass); the preset keeps the paper's constant rate.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from qgf_core.errors import QGFError
 ARCHITECTURES = ("transformer", "mlp")
 TARGETS = ("iql", "mc")
 SELECTIONS = ("td", "return", "last")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -67,6 +71,7 @@ class IQLConfig:
     discount: float = 0.99  # gamma in y = r + gamma (1 - d) V(s', z'), once per chunk transition
     polyak: float = 0.005  # target critic update: Qbar <- (1 - polyak) Qbar + polyak Q, once per step
     lr: float = 3e-4  # AdamW learning rate for both Q and V
+    lr_schedule: str = "constant"  # "constant" (the paper) or "cosine": annealed to 0 over the step budget, so the last checkpoint is a settled one
     weight_decay: float = 0.01  # AdamW weight decay (torch's default)
     batch_size: int = 16  # chunk transitions per step and per process
     grad_clip: float = 10.0  # max gradient norm, applied to Q and V separately
@@ -86,6 +91,8 @@ class IQLConfig:
             raise QGFError(f"Critic target must be one of {', '.join(TARGETS)} (got {self.target!r}).")
         if self.select_by not in SELECTIONS:
             raise QGFError(f"Checkpoint selection must be one of {', '.join(SELECTIONS)} (got {self.select_by!r}).")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise QGFError(f"Learning-rate schedule must be one of {', '.join(LR_SCHEDULES)} (got {self.lr_schedule!r}).")
         if self.steps is not None and self.steps < 1:
             raise QGFError(f"--steps must be at least 1 (got {self.steps}).")
         if self.eval_every is not None and self.eval_every < 1:

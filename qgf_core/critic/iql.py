@@ -16,6 +16,7 @@ for V(s', z'); the target critic always in eval mode) so the regression targets 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -28,6 +29,13 @@ def expectile_loss(diff: Tensor, expectile: float) -> Tensor:
     """E[w(diff) diff^2] with w = expectile where diff > 0, else 1 - expectile (diff = Qbar - V)."""
     weight = torch.where(diff > 0, torch.full_like(diff, expectile), torch.full_like(diff, 1.0 - expectile))
     return (weight * diff.pow(2)).mean()
+
+
+def scheduled_lr(base: float, step: int, total_steps: int, schedule: str) -> float:
+    """Learning rate for optimizer step `step` (0-based) of `total_steps`: constant, or cosine-annealed to 0."""
+    if schedule == "constant":
+        return base
+    return 0.5 * base * (1.0 + math.cos(math.pi * min(step, total_steps) / max(total_steps, 1)))
 
 
 def td_target(reward: Tensor, terminal: Tensor, next_v: Tensor, discount: float) -> Tensor:

@@ -458,7 +458,7 @@ def train_critic(
     for m in members:
         m.q.train(), m.v.train()
 
-    from qgf_core.critic.iql import mc_step
+    from qgf_core.critic.iql import mc_step, scheduled_lr
 
     step_fn = mc_step if iql.target == "mc" else iql_step
     contrast = iql.contrast_weight > 0
@@ -493,6 +493,10 @@ def train_critic(
                 stream = batches(k, first)
                 for step in range(first + 1, last + 1):
                     batch = next(stream)
+                    lr = scheduled_lr(iql.lr, step - 1, total_steps, iql.lr_schedule)  # from the step, so a resumed run agrees
+                    for opt in (member.q_opt, member.v_opt):
+                        for group in opt.param_groups:
+                            group["lr"] = lr
                     if contrast:  # seeded by (member, step): a resumed run draws the same pairs
                         import numpy as np
 
