@@ -132,7 +132,7 @@ def command(
     console.print(
         f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
         "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
-        "result (best-of-16 re-ranking with the shipped critic: +9.0 points on 200 fresh paired seeds, McNemar "
-        "one-sided p = 0.0003; seeds, commands, machine) is in docs/results.md; "
+        "result (best-of-16 re-ranking with the shipped critic: +7.0 points on 400 fresh paired seeds, 253 -> 281 "
+        "successes, McNemar one-sided p = 0.00003; seeds, commands, machine) is in docs/results.md; "
         "scripts/campaign.sh reruns it."
     )
