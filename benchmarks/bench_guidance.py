@@ -10,7 +10,8 @@ Conditions, timed in interleaved rounds (so drifting machine load hits all of th
   guided          the paper's configuration (beta 2, clip 1, every step), diagnose_unguided off
   guided+diag     the same plus the unguided reference row for q_unguided (GuidanceConfig's default)
   guided-last3    the paper's configuration but only the last 3 of 10 flow steps guided
-  best-of-4       V-GPS: 4 plain candidates in one batched pass, the critic picks one
+  best-of-N       V-GPS: N plain candidates in one batched pass, the critic picks one (N = 4 for both
+                  policies; also 16 and 64 for the tiny one, the configurations measured in docs/results.md)
 
 Prints a table and the guided/unguided ratios (medians of per-chunk process CPU time with one torch
 thread, so other load on a shared machine does not skew them; wall times are in the JSON); writes
@@ -51,7 +52,7 @@ def observations(policy, rng, batch_size: int):
     ]
 
 
-def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> dict:
+def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0, best_of: tuple[int, ...] = (4,)) -> dict:
     import numpy as np
     import torch
 
@@ -68,7 +69,8 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> d
         "guided": (GuidanceConfig(beta=2.0, diagnose_unguided=False), critic, 1),
         "guided+diag": (GuidanceConfig(beta=2.0), critic, 1),
         "guided-last3": (GuidanceConfig(beta=2.0, last_k_steps=3, diagnose_unguided=False), critic, 1),
-        "best-of-4": (GuidanceConfig(beta=float("inf"), best_of_n=4, best_of_n_guided=False), critic, 4),
+        **{f"best-of-{n}": (GuidanceConfig(beta=float("inf"), best_of_n=n, best_of_n_guided=False), critic, n)
+           for n in best_of},
     }
     times: dict[str, list[float]] = {name: [] for name in conditions}
     cpu: dict[str, list[float]] = {name: [] for name in conditions}
@@ -100,7 +102,7 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0) -> d
         "ratio_guided_vs_unguided": med["guided"] / med["unguided"],
         "ratio_guided_diag_vs_unguided": med["guided+diag"] / med["unguided"],
         "ratio_guided_last3_vs_unguided": med["guided-last3"] / med["unguided"],
-        "ratio_best_of_4_vs_unguided": med["best-of-4"] / med["unguided"],
+        **{f"ratio_best_of_{n}_vs_unguided": med[f"best-of-{n}"] / med["unguided"] for n in best_of},
     }
 
 
@@ -136,7 +138,7 @@ def main() -> None:
             tiny = load_policy(path, device="cpu")
             t_load = time.perf_counter() - t
         result["tiny_build_s"], result["tiny_load_s"] = t_build, t_load
-        result["policies"].append(bench_policy("tiny", tiny, args.reps_tiny, warmup=2))
+        result["policies"].append(bench_policy("tiny", tiny, args.reps_tiny, warmup=2, best_of=(4, 16, 64)))
 
     if not args.skip_full:
         t = time.perf_counter()
@@ -147,13 +149,12 @@ def main() -> None:
 
     print()
     print("median process CPU time per chunk (1 torch thread):")
-    print(f"{'policy':<44} {'params':>9} {'unguided':>10} {'guided':>10} {'g+diag':>10} {'last3':>10} {'best-of-4':>10} {'guided/ung':>10} {'g+diag/ung':>10} {'last3/ung':>10} {'bo4/ung':>10}")
     for r in result["policies"]:
         m = r["median_cpu_s"]
-        print(f"{r['policy']:<44} {r['parameters'] / 1e6:>8.1f}M {m['unguided'] * 1e3:>8.0f}ms {m['guided'] * 1e3:>8.0f}ms "
-              f"{m['guided+diag'] * 1e3:>8.0f}ms {m['guided-last3'] * 1e3:>8.0f}ms {m['best-of-4'] * 1e3:>8.0f}ms "
-              f"{r['ratio_guided_vs_unguided']:>10.3f} {r['ratio_guided_diag_vs_unguided']:>10.3f} "
-              f"{r['ratio_guided_last3_vs_unguided']:>10.3f} {r['ratio_best_of_4_vs_unguided']:>10.3f}")
+        print(f"{r['policy']} ({r['parameters'] / 1e6:.1f}M parameters):")
+        for name, seconds in m.items():
+            ratio = "" if name == "unguided" else f"  {seconds / m['unguided']:.3f}x unguided"
+            print(f"  {name:<14} {seconds * 1e3:>8.1f} ms{ratio}")
     write_result(args.out, result)
 
 
