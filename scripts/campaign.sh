@@ -3,7 +3,7 @@
 # paired evaluation that can show an effect. Every step is a plain qgf command, printed before it runs;
 # recording uses every core (`qgf record --workers`), episodes still seeded and written in order.
 #
-#   scripts/campaign.sh data/campaign                              # the full run (see the variables; ~2.5 h on 2 cores)
+#   scripts/campaign.sh data/campaign                              # the full run (see the variables; ~5 h on 2 cores)
 #   CRITIC_EPISODES=60 EVAL_EPISODES=20 scripts/campaign.sh data/small
 #
 # Resumable: a step whose output exists is skipped (recording resumes with --resume).
@@ -11,13 +11,14 @@ set -euo pipefail
 D=${1:-data/campaign}
 QGF=${QGF:-.venv/bin/qgf}
 WORKERS=${WORKERS:-$(nproc)}
-CRITIC_EPISODES=${CRITIC_EPISODES:-5200}    # frozen-policy rollouts for the critic (the fourth pass's scale: ~95 min on 2 cores)
+CRITIC_EPISODES=${CRITIC_EPISODES:-9700}    # frozen-policy rollouts for the critic (the shipped critic's scale: ~3 h on 2 cores)
 SCENE_REPEATS=${SCENE_REPEATS:-8}           # noise draws per critic scene (contrast between chunks of one scene)
 SESSION_EPISODES=${SESSION_EPISODES:-300}   # critic data in sessions of at most this many episodes (each its own seed range)
 CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no success took over 16.4 s in 387 measured episodes)
-EVAL_EPISODES=${EVAL_EPISODES:-200}         # per condition, held-out paired seeds 100000..
+EVAL_EPISODES=${EVAL_EPISODES:-400}         # per condition, held-out paired seeds EVAL_SEED..
+EVAL_SEED=${EVAL_SEED:-100600}              # the sixth pass's confirmation range (docs/results.md)
 TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1 --steps 6000 --select-by last}  # the shipped critic's setting; TRAIN_ARGS="" for the sim preset, or "--preset paper"
-CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon8-rerank bon16-rerank"}
+CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon16-rerank bon64-rerank"}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
 
 run() { echo "+ qgf $*" >&2; $QGF "$@"; }
@@ -50,12 +51,12 @@ run extract "$D/chunks.h5" --data-dir "$D"
 # 5. evaluation on held-out seeds, paired across conditions (same scenes and sampler noise)
 for cond in $CONDITIONS; do
   case $cond in
-    baseline)     record baseline "$EVAL_EPISODES" 100000 --condition baseline ;;
-    qgf-beta*)    record "$cond" "$EVAL_EPISODES" 100000 --condition "$cond" --critic "$D/critics/critic" --beta "${cond#qgf-beta}" ;;
+    baseline)     record baseline "$EVAL_EPISODES" "$EVAL_SEED" --condition baseline ;;
+    qgf-beta*)    record "$cond" "$EVAL_EPISODES" "$EVAL_SEED" --condition "$cond" --critic "$D/critics/critic" --beta "${cond#qgf-beta}" ;;
     bon*-rerank)  n=${cond#bon}; n=${n%-rerank}
-                  record "$cond" "$EVAL_EPISODES" 100000 --condition "$cond" --critic "$D/critics/critic" --best-of-n "$n" --best-of-n-unguided ;;
+                  record "$cond" "$EVAL_EPISODES" "$EVAL_SEED" --condition "$cond" --critic "$D/critics/critic" --best-of-n "$n" --best-of-n-unguided ;;
     bon*-guided)  n=${cond#bon}; n=${n%-guided}
-                  record "$cond" "$EVAL_EPISODES" 100000 --condition "$cond" --critic "$D/critics/critic" --best-of-n "$n" --beta 2 ;;
+                  record "$cond" "$EVAL_EPISODES" "$EVAL_SEED" --condition "$cond" --critic "$D/critics/critic" --best-of-n "$n" --beta 2 ;;
     *) echo "unknown condition $cond" >&2; exit 2 ;;
   esac
 done
