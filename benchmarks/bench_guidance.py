@@ -11,7 +11,10 @@ Conditions, timed in interleaved rounds (so drifting machine load hits all of th
   guided+diag     the same plus the unguided reference row for q_unguided (GuidanceConfig's default)
   guided-last3    the paper's configuration but only the last 3 of 10 flow steps guided
   best-of-N       V-GPS: N plain candidates in one batched pass, the critic picks one (N = 4 for both
-                  policies; also 16 and 64 for the tiny one, the configurations measured in docs/results.md)
+                  policies; also 16 and 64 for the tiny one, the configurations measured in docs/results.md);
+                  the VLM prefix runs once per observation and its key/value cache is shared by the rows
+  best-of-N/rows  the same with the previous path, where every candidate row ran the VLM prefix itself
+                  (restored here only for this comparison)
 
 Prints a table and the guided/unguided ratios (medians of per-chunk process CPU time with one torch
 thread, so other load on a shared machine does not skew them; wall times are in the JSON); writes
@@ -52,6 +55,34 @@ def observations(policy, rng, batch_size: int):
     ]
 
 
+class prefix_per_row:
+    """While active (and `on`), every best-of-N row runs the VLM prefix itself, as before the prefix
+    key/value cache was shared: the baseline the shared path is measured against."""
+
+    def __init__(self, on: bool):
+        self.on = on
+
+    def __enter__(self):
+        if not self.on:
+            return
+        from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
+
+        from qgf_core.guidance.modeling_guidance import _RUN_ATTR, GuidedVLAFlowMatching
+
+        def embed_prefix(model, *args, **kwargs):
+            out = VLAFlowMatching.embed_prefix(model, *args, **kwargs)
+            run = model.__dict__.get(_RUN_ATTR)
+            return out if run is None or run.rows is None else tuple(x.index_select(0, run.rows) for x in out)
+
+        GuidedVLAFlowMatching.embed_prefix = embed_prefix  # prefix batch = rows, so no cache fan-out happens
+
+    def __exit__(self, *exc):
+        if self.on:
+            from qgf_core.guidance.modeling_guidance import GuidedVLAFlowMatching
+
+            del GuidedVLAFlowMatching.embed_prefix
+
+
 def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0, best_of: tuple[int, ...] = (4,)) -> dict:
     import numpy as np
     import torch
@@ -72,14 +103,16 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0, best
         **{f"best-of-{n}": (GuidanceConfig(beta=float("inf"), best_of_n=n, best_of_n_guided=False), critic, n)
            for n in best_of},
     }
+    conditions.update({f"{name}/rows": (*conditions[name], "rows") for name in list(conditions) if name.startswith("best-of-")})
     times: dict[str, list[float]] = {name: [] for name in conditions}
     cpu: dict[str, list[float]] = {name: [] for name in conditions}
     for round_ in range(warmup + reps):
-        for name, (cfg, crit, n) in conditions.items():
+        for name, (cfg, crit, n, *path) in conditions.items():
             noise = policy.make_noise(n, gen)
-            t, c = time.perf_counter(), time.process_time()
-            policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=crit)
-            dt, dc = time.perf_counter() - t, time.process_time() - c
+            with prefix_per_row(bool(path)):
+                t, c = time.perf_counter(), time.process_time()
+                policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=crit)
+                dt, dc = time.perf_counter() - t, time.process_time() - c
             if round_ >= warmup:
                 times[name].append(dt)
                 cpu[name].append(dc)
@@ -103,6 +136,7 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0, best
         "ratio_guided_diag_vs_unguided": med["guided+diag"] / med["unguided"],
         "ratio_guided_last3_vs_unguided": med["guided-last3"] / med["unguided"],
         **{f"ratio_best_of_{n}_vs_unguided": med[f"best-of-{n}"] / med["unguided"] for n in best_of},
+        **{f"ratio_best_of_{n}_rows_vs_shared_prefix": med[f"best-of-{n}/rows"] / med[f"best-of-{n}"] for n in best_of},
     }
 
 
@@ -154,7 +188,7 @@ def main() -> None:
         print(f"{r['policy']} ({r['parameters'] / 1e6:.1f}M parameters):")
         for name, seconds in m.items():
             ratio = "" if name == "unguided" else f"  {seconds / m['unguided']:.3f}x unguided"
-            print(f"  {name:<14} {seconds * 1e3:>8.1f} ms{ratio}")
+            print(f"  {name:<17} {seconds * 1e3:>8.1f} ms{ratio}")
     write_result(args.out, result)
 
 

@@ -189,6 +189,31 @@ def test_best_of_n_returns_the_critic_favourite(setup, guided):
         torch.testing.assert_close(d.q_unguided, d.best_scores[:, 0])
 
 
+@pytest.mark.parametrize("diagnose", [False, True])
+def test_best_of_n_runs_the_prefix_once_per_observation(setup, monkeypatch, diagnose):
+    """The VLM prefix pass (images, language, state) is shared by all candidate rows: its batch is B, not B * N."""
+    import torch
+
+    policy, batch, _, target = setup
+    n = 4
+    vlm_with_expert = policy.policy.model.vlm_with_expert
+    forward = vlm_with_expert.forward
+    prefix_batches, suffix_batches = [], []
+
+    def spy(*args, **kwargs):
+        prefix, suffix = kwargs["inputs_embeds"]
+        (prefix_batches if prefix is not None else suffix_batches).append((prefix if prefix is not None else suffix).shape[0])
+        return forward(*args, **kwargs)
+
+    monkeypatch.setattr(vlm_with_expert, "forward", spy)
+    noise = policy.make_noise(B * n, torch.Generator().manual_seed(3))
+    cfg = GuidanceConfig(beta=2.0, best_of_n=n, diagnose_unguided=diagnose)
+    policy.predict_chunk(batch, noise=noise, guidance=cfg, critic=_toward(target))
+    rows = B * n + (B if diagnose else 0)  # guided candidates, plus the unguided reference rows
+    assert prefix_batches == [B]
+    assert suffix_batches == [rows] * policy.policy.config.num_steps
+
+
 def test_last_k_steps_guides_only_the_final_steps(setup):
     import torch
 

@@ -10,9 +10,10 @@ where the model was trained on x_t = t * noise + (1 - t) * a and v = noise - a. 
 and since dt < 0, x moves by +|dt| * m * clip(g) / beta: toward higher Q.
 
 Installation: `GuidedVLAFlowMatching` subclasses lerobot's `VLAFlowMatching` and overrides only
-`denoise_step` (the velocity) and `embed_prefix` (to share one image encoding across the rows of
-best-of-N / reference samples). `install(model)` assigns it to an already-loaded model's `__class__`:
-no weight is copied or re-initialised. Without an active `SamplingRun` both overrides return
+`denoise_step`: the velocity, and the fan-out of the prefix key/value cache to the rows of best-of-N /
+reference samples (so images, language and state go through the VLM once per observation, however
+many candidates are drawn). `install(model)` assigns it to an already-loaded model's `__class__`:
+no weight is copied or re-initialised. Without an active `SamplingRun` the override returns
 exactly what lerobot computes. The critic lives in the `SamplingRun` (a plain object in the model's
 `__dict__` only for the duration of one call), never in the module tree or the state_dict.
 """
@@ -207,6 +208,7 @@ class SamplingRun:
     gate_m: list[Tensor] = field(default_factory=list)
     correction_norm: list[Tensor] = field(default_factory=list)
     guided_steps: list[bool] = field(default_factory=list)
+    cache_fanned_out: bool = False  # the prefix KV cache was expanded from observations to rows
 
     def tokens(self) -> Tensor:
         """z (B, N, D) of the observations: connector outputs concatenated over cameras."""
@@ -261,18 +263,17 @@ class SamplingRun:
 class GuidedVLAFlowMatching(VLAFlowMatching):
     """lerobot's VLAFlowMatching with the QGF velocity; identical to it when no run is active."""
 
-    def embed_prefix(self, images, img_masks, lang_tokens, lang_masks, state=None):
-        out = super().embed_prefix(images, img_masks, lang_tokens, lang_masks, state=state)
-        run = self.__dict__.get(_RUN_ATTR)
-        if run is None or run.rows is None:
-            return out
-        # Images were encoded once per observation; the extra rows (best-of-N candidates, the
-        # unguided reference) reuse that prefix.
-        return tuple(x.index_select(0, run.rows) for x in out)
-
     def denoise_step(self, prefix_pad_masks, past_key_values, x_t, timestep):
-        v_t = super().denoise_step(prefix_pad_masks, past_key_values, x_t, timestep)
         run = self.__dict__.get(_RUN_ATTR)
+        if run is not None and run.rows is not None and prefix_pad_masks.shape[0] != x_t.shape[0]:
+            # The prefix (images, language, state) went through the VLM once per observation; the
+            # extra rows (best-of-N candidates, the unguided reference) share its key/value cache,
+            # fanned out once here (denoise steps only crop the cache, never re-batch it).
+            if not run.cache_fanned_out:
+                past_key_values.batch_select_indices(run.rows)
+                run.cache_fanned_out = True
+            prefix_pad_masks = prefix_pad_masks.index_select(0, run.rows)
+        v_t = super().denoise_step(prefix_pad_masks, past_key_values, x_t, timestep)
         if run is None or run.critic is None or not run.config.corrects_velocity:
             return v_t
         return run.guide(x_t, v_t, timestep)
