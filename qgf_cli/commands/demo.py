@@ -132,7 +132,7 @@ def command(
     console.print(
         f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
         "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
-        "result (best-of-64 re-ranking with the shipped critic: +11.25 points on 400 untouched paired seeds, 254 -> 299 "
-        "successes, 44 -> 21 timeouts, McNemar one-sided p = 1.5e-9; seeds, commands, machine) is in docs/results.md; "
+        "result (best-of-64 re-ranking with the shipped critic: +11.5 points on 600 untouched paired seeds, 375 -> 444 "
+        "successes, 69 -> 31 timeouts, McNemar one-sided p = 2.2e-14; seeds, commands, machine) is in docs/results.md; "
         "scripts/campaign.sh reruns it."
     )
