@@ -54,8 +54,9 @@ def command(
 
     Each frame keeps both camera images, the state, the executed action and, where a chunk was
     produced, the sampler's normalized chunk. Simulator episodes are labelled by the simulator; on a
-    robot the operator is asked for each outcome (timeouts come from the clock). Ctrl-C keeps every
-    finished episode.
+    robot the operator is asked for each outcome (timeouts come from the clock). Ctrl-C, or `kill PID`
+    for a run started in the background (where the shell makes it ignore Ctrl-C), keeps every finished
+    episode.
 
     Example: qgf record --episodes 40 --seed 100000
 
