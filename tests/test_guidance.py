@@ -271,3 +271,17 @@ def test_config_validation_and_round_trip():
     cfg = GuidanceConfig(beta=float("inf"), gate=True)
     assert cfg.to_dict()["beta"] == "inf" and GuidanceConfig.from_dict(cfg.to_dict()) == cfg
     assert not cfg.corrects_velocity and GuidanceConfig().corrects_velocity
+
+
+def test_condition_tags_tell_the_kinds_of_guidance_apart():
+    # `qgf report` groups by condition: each kind of guidance needs its own default tag.
+    tags = {
+        GuidanceConfig(beta=2.0).condition_tag(),
+        GuidanceConfig(beta=2.0, best_of_n=64).condition_tag(),
+        GuidanceConfig(beta=2.0, best_of_n=64, best_of_n_guided=False).condition_tag(),
+        GuidanceConfig(beta=0.5).condition_tag(),
+        GuidanceConfig(beta=2.0, gate=True).condition_tag(),
+    }
+    assert tags == {"qgf-beta2", "qgf-beta2-best-of-64", "best-of-64-rerank", "qgf-beta0.5", "qgf-beta2-gated"}
+    # beta = inf does not correct the velocity: best-of-N then re-ranks plain samples
+    assert GuidanceConfig(beta=float("inf"), best_of_n=8).condition_tag() == "best-of-8-rerank"

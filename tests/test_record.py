@@ -244,6 +244,13 @@ def test_guided_recording_stores_diagnostics(tmp_path, tiny_policy_dir, tiny_pol
     log = json.loads((root / GUIDANCE_LOG).read_text())
     assert [c["frame_index"] for c in log["episodes"]["0"]] == [0, REPLAN]
 
+    # Unguided re-ranking gets its own default condition, so `qgf report` never pools it with QGF's episodes.
+    result = qgf("record", "--data-dir", data, "--policy", tiny_policy_dir, "--critic", "latest", "--best-of-n", "2",
+                 "--best-of-n-unguided", "--timeout-s", "1", "--replan-every", str(REPLAN), "--device", "cpu", "--episodes", "1")
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    (rerank,) = [p for p in (data / "raw").iterdir() if p.name != "guided"]
+    assert rerank.name.startswith("best-of-2-rerank-") and read_session(rerank).condition == "best-of-2-rerank"
+
 
 def _robot_config(tmp_path: Path) -> Path:
     config = tmp_path / "robot.yaml"

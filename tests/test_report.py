@@ -277,9 +277,9 @@ def test_mcnemar_on_episodes_paired_by_seed(tmp_path):
     assert next(c for c in payload["conditions"] if c["condition"] == "best-of-4")["mcnemar_p_one_sided"] is None
     cells = _table_rows(render(report, "table"))["qgf-beta2"]
     assert cells[3] == "1/40" and cells[8] == f"{q.p_one_sided:.3g}"  # timeouts and Fisher stay where they were
-    assert cells[10:13] == ["40 (+9/-2)", f"{67 / 2048:.3g}", f"{2 * 67 / 2048:.3g}"]
+    assert cells[10:13] == ["40 (+9/-2) +17.5 pp", f"{67 / 2048:.3g}", f"{2 * 67 / 2048:.3g}"]
     md = render(report, "markdown")
-    assert "McNemar 1-sided" in md and "| 40 (+9/-2) |" in md and "Timeouts on the 40 paired seeds: 'qgf-beta2' 1, 'baseline' 4" in md
+    assert "McNemar 1-sided" in md and "| 40 (+9/-2) +17.5 pp |" in md and "Timeouts on the 40 paired seeds: 'qgf-beta2' 1, 'baseline' 4" in md
     assert float(next(r for r in csv.DictReader(io.StringIO(render(report, "csv"))) if r["condition"] == "qgf-beta2")["mcnemar_p_two_sided"]) == row["mcnemar_p_two_sided"]
     assert "McNemar" in render(report, "latex")
 
@@ -297,6 +297,24 @@ def test_mcnemar_edge_cases_and_ambiguous_seeds(tmp_path):
     (comp,) = report.comparisons
     assert (comp.pairs, comp.pairs_better, comp.pairs_worse) == (2, 2, 0)
     assert any("2 seed(s) occur more than once in 'qgf'" in n for n in report.notes)
+
+
+def test_paired_difference_when_a_condition_covers_part_of_the_baseline(tmp_path):
+    # Baseline on 8 seeds: the first 4 (where the half-run condition also ran) fail, the last 4 succeed.
+    make_seeded(tmp_path, "frozen", "baseline", ["failure"] * 4 + ["success"] * 4, 0)
+    make_seeded(tmp_path, "half", "best-of-64", ["success", "success", "success", "failure"], 0)
+    report = collect_report(data_dir=tmp_path)
+    (comp,) = report.comparisons
+    # Unpaired, 3/4 against 4/8 looks like +25 points; on the same 4 seeds it is +3 of 4 = +75 points.
+    assert comp.difference == pytest.approx(0.75 - 0.5)
+    assert (comp.pairs, comp.pairs_better, comp.pairs_worse) == (4, 3, 0)
+    assert comp.paired_difference == pytest.approx(0.75)
+    md = render(report, "markdown")
+    assert "| 4 (+3/-0) +75.0 pp |" in md and "+25.0 pp" in md
+    row = next(c for c in json.loads(render(report, "json"))["conditions"] if c["condition"] == "best-of-64")
+    assert row["paired_difference"] == pytest.approx(0.75)
+    only_baseline = collect_report(data_dir=tmp_path, datasets=["frozen"])
+    assert only_baseline.comparisons == []
 
 
 def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):

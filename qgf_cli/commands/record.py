@@ -12,8 +12,8 @@ import typer
 from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt, guidance_options
 
 
-def default_condition(critic: str | None, beta: float) -> str:
-    return f"qgf-beta{beta:g}" if critic is not None else "baseline"
+def default_condition(critic: str | None, guidance: "GuidanceConfig") -> str:
+    return guidance.condition_tag() if critic is not None else "baseline"
 
 
 if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
@@ -31,7 +31,7 @@ def command(
     name: Annotated[Optional[str], typer.Option("--name", help="Session name: the dataset goes to data/raw/<name> (default: condition + timestamp).", show_default=False)] = None,
     policy: PolicyOpt = None,
     critic: CriticOpt = None,
-    condition: Annotated[Optional[str], typer.Option("--condition", help="Free-text tag stored with the data (default: baseline, or qgf-beta<beta> with a critic).", show_default=False)] = None,
+    condition: Annotated[Optional[str], typer.Option("--condition", help="Free-text tag stored with the data (default: baseline; with a critic qgf-beta<beta>, qgf-beta<beta>-best-of-<N>, or best-of-<N>-rerank with --best-of-n-unguided).", show_default=False)] = None,
     distractor: Annotated[bool, typer.Option("--distractor", help="Simulator: put the yellow tape-measure distractor into the scene.")] = False,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Session seed: episode i uses seed + i for the scene and the sampler noise (default 0; with --resume the stored one).", show_default=False)] = None,
     timeout_s: Annotated[float, typer.Option("--timeout-s", help="The paper's clock: seconds from the first motion until the episode is a timeout.")] = 180.0,
@@ -77,7 +77,7 @@ def command(
     if server is not None and critic is not None:
         raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
     # With --server the server's critic decides the default condition (filled in once it has answered).
-    shown = condition or ("served" if server is not None else default_condition(critic, beta))
+    shown = condition or ("served" if server is not None else default_condition(critic, guidance))
     name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
     if resume and not root.exists():
@@ -93,7 +93,7 @@ def command(
 
     request = RecordRequest(
         root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, guidance=guidance if critic_dir is not None else None,
-        condition=condition or (None if server is not None else default_condition(critic, beta)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
+        condition=condition or (None if server is not None else default_condition(critic, guidance)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
         workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source,

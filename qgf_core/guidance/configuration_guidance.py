@@ -65,6 +65,19 @@ class GuidanceConfig:
         return self.enabled and self.best_of_n > 1
 
 
+    def condition_tag(self) -> str:
+        """The default `--condition` of sessions guided this way, distinct per kind of guidance.
+
+        `qgf report` groups episodes by condition, so plain QGF, guided best-of-N and unguided
+        re-ranking must never share a tag: qgf-beta2, qgf-beta2-best-of-64, best-of-64-rerank.
+        """
+        guided = f"qgf-beta{self.beta:g}" + ("-gated" if self.gate else "")
+        if self.best_of_n == 1:
+            return guided
+        if not self.best_of_n_guided or not self.corrects_velocity:
+            return f"best-of-{self.best_of_n}-rerank"
+        return f"{guided}-best-of-{self.best_of_n}"
+
     def to_dict(self) -> dict:
         """JSON-friendly form (inf beta as the string "inf"), as sessions and critics record it."""
         d = asdict(self)

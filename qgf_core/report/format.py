@@ -22,12 +22,12 @@ COLUMNS = [  # (row key, header); the notes under each table spell out what the 
     ("ci", "95% CI (Wilson)"),
     ("timeouts", "Timeouts"),
     ("failures", "Failures"),
-    ("duration", "Mean dur. (s)"),
+    ("duration", "Dur. (s)"),
     ("unlabelled", "Unlabelled"),
     ("difference", "Diff."),
     ("p_one", "p one-sided"),
     ("p_two", "p two-sided"),
-    ("pairs", "Pairs +/-"),
+    ("pairs", "Pairs +/- (diff.)"),
     ("mc_one", "McNemar 1-sided"),
     ("mc_two", "McNemar 2-sided"),
 ]
@@ -96,6 +96,7 @@ def report_rows(report: Report) -> list[dict]:
             "paired_episodes": comp.pairs if comp else None,
             "paired_better": comp.pairs_better if comp else None,
             "paired_worse": comp.pairs_worse if comp else None,
+            "paired_difference": _num(comp.paired_difference) if comp else None,
             "paired_timeouts": comp.pairs_timeouts if comp else None,
             "paired_baseline_timeouts": comp.pairs_baseline_timeouts if comp else None,
             "mcnemar_p_one_sided": _num(comp.mcnemar_p_one_sided) if comp else None,
@@ -112,7 +113,8 @@ def report_rows(report: Report) -> list[dict]:
             "difference": "" if is_baseline else ("n/a" if math.isnan(diff) else f"{100 * diff:+.1f} pp"),
             "p_one": "" if is_baseline else _p(p_one),
             "p_two": "" if is_baseline else _p(p_two),
-            "pairs": "" if is_baseline or comp is None else f"{comp.pairs} (+{comp.pairs_better}/-{comp.pairs_worse})",
+            "pairs": "" if is_baseline or comp is None else f"{comp.pairs} (+{comp.pairs_better}/-{comp.pairs_worse})"
+            + ("" if math.isnan(comp.paired_difference) else f" {100 * comp.paired_difference:+.1f} pp"),
             "mc_one": "" if is_baseline or comp is None else _p(comp.mcnemar_p_one_sided),
             "mc_two": "" if is_baseline or comp is None else _p(comp.mcnemar_p_two_sided),
         }
@@ -124,9 +126,10 @@ def report_notes(report: Report) -> list[str]:
     """The lines under every table: the test's direction, the window, unlabelled and skipped data."""
     notes = [
         f"Fisher's exact test against {report.baseline!r}: two-sided, and one-sided with H1: {report.one_sided_alternative}. "
-        "Success (rate) = successes/labelled episodes; timeouts are a subset of failures; mean duration over labelled episodes.",
+        "Success (rate) = successes/labelled episodes; timeouts are a subset of failures; Dur. = mean episode duration over labelled episodes.",
         f"McNemar's exact test on episodes paired by seed with {report.baseline!r} (binomial test on the discordant pairs): "
-        f"Pairs +/- = paired seeds (+ where only the condition succeeded, - where only the baseline did); one-sided H1: {report.paired_alternative}.",
+        f"Pairs +/- (diff.) = paired seeds (+ where only the condition succeeded, - where only the baseline did) and the success-rate difference on those seeds, (+ minus -) / pairs; one-sided H1: {report.paired_alternative}. "
+        "Diff. compares each condition's rate over all its episodes with the baseline's over all of its own, paired or not.",
     ]
     for c in report.comparisons:
         if c.pairs:
@@ -167,7 +170,7 @@ def to_csv(report: Report) -> str:
     rows = report_rows(report)
     fields = ["condition", "episodes", "successes", "success_rate", "ci_low", "ci_high", "timeouts", "failures",
               "mean_duration_s", "unlabelled", "difference", "p_one_sided", "p_two_sided", "paired_episodes", "paired_better",
-              "paired_worse", "paired_timeouts", "paired_baseline_timeouts", "mcnemar_p_one_sided", "mcnemar_p_two_sided",
+              "paired_worse", "paired_difference", "paired_timeouts", "paired_baseline_timeouts", "mcnemar_p_one_sided", "mcnemar_p_two_sided",
               "datasets", "unlabelled_episodes"]
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=fields, lineterminator="\n")

@@ -86,6 +86,7 @@ class Comparison:
     mcnemar_p_one_sided: float = math.nan  # McNemar's exact test, H1: this condition is better
     pairs_timeouts: int = 0  # timeouts of this condition among the paired episodes
     pairs_baseline_timeouts: int = 0  # the baseline's timeouts on the same seeds
+    paired_difference: float = math.nan  # success-rate difference on the paired seeds only: (better - worse) / pairs
 
 
 @dataclass
@@ -264,6 +265,9 @@ def collect_report(
             mcnemar_p_two_sided=m.p_two_sided, mcnemar_p_one_sided=m.p_one_sided,
             pairs_timeouts=sum(outcomes[k] == "timeout" for k in shared),
             pairs_baseline_timeouts=sum(ref_outcomes[k] == "timeout" for k in shared),
+            # "Diff." compares whole conditions; when a condition covers only part of the baseline's
+            # seeds (a half run, a screen), this is the like-for-like difference.
+            paired_difference=(better - worse) / len(shared) if shared else math.nan,
         ))
     return Report(
         baseline=baseline,

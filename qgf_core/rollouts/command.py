@@ -89,7 +89,7 @@ class RecordRequest:
     policy: str | None = None  # checkpoint dir or hub id; None: the shipped simulator policy
     critic_dir: Path | None = None  # critic directory; None records the frozen baseline
     guidance: "GuidanceConfig | None" = None  # how the critic steers (beta, clip, ensemble, gate, best-of-N); None: the paper's defaults
-    condition: str | None = None  # free-text tag stored in the session (None: baseline or qgf-beta<beta>)
+    condition: str | None = None  # free-text tag stored in the session (None: baseline, or GuidanceConfig.condition_tag())
     distractor: bool = False  # simulator tape-measure distractor
     seed: int | None = None  # session seed (None: 0, or the stored one with resume)
     timeout_s: float = 180.0  # the paper's clock
@@ -222,6 +222,17 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
     return SimEmbodiment(env), features, "qgf_sim"
 
 
+
+def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> str:
+    """baseline without a critic; else the guidance's own tag (a served critic's guidance included)."""
+    if critic_id is None:
+        return "baseline"
+    if guidance:
+        from qgf_core.guidance.configuration_guidance import GuidanceConfig
+
+        return GuidanceConfig.from_dict(guidance).condition_tag()
+    return f"qgf-beta{beta:g}"
+
 def record(request: RecordRequest, console=None) -> SessionProgress:
     """`qgf record`: set up source, embodiment, dataset and session; record with a progress bar."""
     from qgf_core import __version__
@@ -251,7 +262,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                                     distractor=request.distractor, timeout_s=request.timeout_s)
     beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
-    condition = request.condition or (f"qgf-beta{beta:g}" if critic_id is not None else "baseline")
+    condition = request.condition or _default_condition(critic_id, guidance, beta)
     try:
         recorded = [k.removeprefix("observation.images.") for k in features if k.startswith("observation.images.")]
         if policy_cameras is not None:
