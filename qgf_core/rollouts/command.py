@@ -5,7 +5,7 @@ of `recorder.py` (or its worker pool, `parallel.py`) behind a progress bar.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -230,7 +230,11 @@ def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> 
     if guidance:
         from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
-        return GuidanceConfig.from_dict(guidance).condition_tag()
+        known = {f.name for f in fields(GuidanceConfig)}  # a server of another version may send more
+        try:
+            return GuidanceConfig.from_dict({k: v for k, v in guidance.items() if k in known}).condition_tag()
+        except (QGFError, TypeError, ValueError):
+            pass
     return f"qgf-beta{beta:g}"
 
 def record(request: RecordRequest, console=None) -> SessionProgress:
