@@ -31,12 +31,14 @@ def command(
     data_dir: DataDirOpt = None,
 ) -> None:
     """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
-    baseline, and McNemar's exact test on episodes paired with the baseline's by seed (same scene and sampler noise).
+    baseline, and McNemar's exact test on episodes paired with the baseline's by seed (same scene and sampler noise),
+    with the success-rate difference on those paired seeds (the one to quote when a condition ran on part of the seeds).
 
     Unlabelled episodes are counted and named, never dropped; a condition with no episodes still gets a row.
 
     Example: [bold]qgf report --episodes 118-157 --plot report.png[/bold]
     Example: [bold]qgf report data/raw/base data/raw/qgf --baseline baseline --format latex > table.tex[/bold]
+    Example: [bold]qgf report --baseline best-of-64-rerank[/bold]   (every condition against re-ranking instead of the frozen policy)
     """
     from qgf_core.report import FORMATS, collect_report, render
     from qgf_core.errors import QGFError
