@@ -18,7 +18,7 @@ CRITIC_TIMEOUT=${CRITIC_TIMEOUT:-30}        # critic data's clock in s (no succe
 EVAL_EPISODES=${EVAL_EPISODES:-400}         # per condition, held-out paired seeds EVAL_SEED..
 EVAL_SEED=${EVAL_SEED:-100600}              # the sixth pass's confirmation range (docs/results.md)
 TRAIN_ARGS=${TRAIN_ARGS---contrast-weight 1 --steps 6000 --select-by last}  # the shipped critic's setting; TRAIN_ARGS="" for the sim preset, or "--preset paper"
-CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon16-rerank bon64-rerank"}
+CONDITIONS=${CONDITIONS:-"baseline qgf-beta2 bon64-rerank bon64-guided"}  # bon64-guided met the target (eighth pass)
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} HF_HUB_OFFLINE=${HF_HUB_OFFLINE:-1}
 
 run() { echo "+ qgf $*" >&2; $QGF "$@"; }

@@ -68,11 +68,11 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
     from qgf_core.paths import shipped_critic_dir
 
     # The shipped critic belongs to the shipped policy: evaluated only when the demo runs that policy, in the
-    # configuration that measured best with it (best-of-64 re-ranking, docs/results.md).
+    # configuration that met the target with it (best-of-64 guided at beta 2, docs/results.md).
     if plan.shipped_critic and "--policy" not in extra_record and (shipped_critic_dir() / "config.json").exists():
         names.append("eval-shipped-critic")
         steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", "eval-shipped-critic", "--condition",
-                      "shipped-critic-bon64-rerank", "--critic", "shipped", "--best-of-n", "64", "--best-of-n-unguided",
+                      "shipped-critic-bon64-beta2", "--critic", "shipped", "--best-of-n", "64", "--beta", "2",
                       "--seed", str(plan.eval_seed), *t, *d, *extra_record])
     steps.append(["report", *[str(root / "raw" / n) for n in names], "--baseline", "baseline", *d])
     return steps
@@ -132,7 +132,8 @@ def command(
     console.print(
         f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
         "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
-        "result (best-of-64 re-ranking with the shipped critic: +11.5 points on 600 untouched paired seeds, 375 -> 444 "
-        "successes, 69 -> 31 timeouts, McNemar one-sided p = 2.2e-14; seeds, commands, machine) is in docs/results.md; "
+        "result (best-of-64 guided at beta 2 with the shipped critic: +13.75 points on 400 untouched paired seeds, 247 -> 302 "
+        "successes, 56 -> 22 timeouts, McNemar one-sided p = 2.1e-12; best-of-64 over all 1,000 confirmation seeds +12.4; "
+        "seeds, commands, machine) is in docs/results.md; "
         "scripts/campaign.sh reruns it."
     )

@@ -64,7 +64,7 @@ def command(
 
     Example: qgf record --episodes 500 --workers 2 --scene-repeats 4 --condition critic-data --seed 0
 
-    Example: qgf record --episodes 200 --critic shipped --best-of-n 64 --best-of-n-unguided --workers 2 --seed 100600
+    Example: qgf record --episodes 400 --critic shipped --best-of-n 64 --beta 2 --workers 2 --seed 101400
     """
     from rich.console import Console
 
