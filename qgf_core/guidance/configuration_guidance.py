@@ -64,7 +64,6 @@ class GuidanceConfig:
         """True when best-of-N selection runs."""
         return self.enabled and self.best_of_n > 1
 
-
     def condition_tag(self) -> str:
         """The default `--condition` of sessions guided this way, distinct per kind of guidance.
 

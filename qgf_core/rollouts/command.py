@@ -222,7 +222,6 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
     return SimEmbodiment(env), features, "qgf_sim"
 
 
-
 def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> str:
     """baseline without a critic; else the guidance's own tag (a served critic's guidance included)."""
     if critic_id is None:
