@@ -75,7 +75,7 @@ def test_restored_state_gives_the_same_observation_and_rollout(prober):
     env = BottleToBoxEnv(SimConfig(timeout_s=TIMEOUT_S))
     env.reset(seed=1)  # another scene first
     env.set_state(snapshot)
-    obs = env._observation()
+    obs = env.observe()
     assert np.array_equal(obs["agent_pos"], state["observation"]["observation.state"])
     for cam in ("body", "wrist"):
         assert np.array_equal(obs["pixels"][cam], state["observation"][f"observation.images.{cam}"])

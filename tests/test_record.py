@@ -398,10 +398,11 @@ def test_parallel_recording_keeps_at_most_two_episodes_per_worker_in_flight(monk
             self.processes = processes
 
         def apply_async(self, fn, args):
-            (index, scene, noise, config), = args
+            group, config = args  # one episode per group without --batch
+            (index, scene, noise), = group
             state["submitted"] += 1
             state["ahead"] = max(state["ahead"], state["submitted"] - state["written"])
-            return Done((index, [{"frame": index}], f"result {index}"))
+            return Done([(index, [{"frame": index}], f"result {index}")])
 
         def close(self):
             pass

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt, guidance_options
+
+
+class FrameMode(str, Enum):
+    """`--frames`: what a session stores (qgf_core.rollouts.recorder.FRAME_MODES)."""
+
+    all = "all"
+    decisions = "decisions"
 
 
 def default_condition(critic: str | None, guidance: "GuidanceConfig") -> str:
@@ -46,6 +54,8 @@ def command(
     video: Annotated[Optional[bool], typer.Option("--video/--no-video", help="Store cameras as videos (default: images in the simulator, videos on a robot).", show_default=False)] = None,
     workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Simulator: run episodes in this many processes (one per core); episodes are still seeded and written in order.")] = 1,
     scene_repeats: Annotated[int, typer.Option("--scene-repeats", min=1, help="Simulator: K consecutive episodes share a scene, each with its own sampler noise (contrast for critic data).")] = 1,
+    frames: Annotated[FrameMode, typer.Option("--frames", help="What the dataset stores: all (every frame, for training and viewing; the default) or decisions (only the frames where the policy produced a chunk: what `qgf align` reads; the simulator then renders only those, about 3x the episodes per core).")] = FrameMode.all,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Simulator: episodes in flight per process (per worker with --workers); when they wait for chunks together the policy answers them in one batched call. Each episode keeps its own sampler noise.")] = 1,
     noise_scale: Annotated[float, typer.Option("--noise-scale", help="Multiply the sampler's initial noise (>1 widens its draws: exploration for critic data; record it as its own --condition).")] = 1.0,
     guidance: GuidanceConfig | None = None,
     outcome_from: Annotated[Optional[str], typer.Option("--outcome-from", help="Robot: answer the end-of-episode questions from this comma-separated list (e.g. success,failure) instead of asking.", show_default=False, hidden=True)] = None,
@@ -65,6 +75,8 @@ def command(
     Example: qgf record --episodes 500 --workers 2 --scene-repeats 4 --condition critic-data --seed 0
 
     Example: qgf record --episodes 400 --critic shipped --best-of-n 64 --beta 2 --workers 2 --seed 101400
+
+    Example: qgf record --episodes 400 --frames decisions --batch 4 --workers 2 --seed 200000   (an evaluation campaign)
     """
     from rich.console import Console
 
@@ -96,7 +108,7 @@ def command(
         condition=condition or (None if server is not None else default_condition(critic, guidance)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
-        workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source,
+        workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source, frames=frames.value, batch=batch,
     )
     figures = record(request, console=console)
     rate = f"{figures.successes}/{figures.done}"

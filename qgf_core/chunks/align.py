@@ -43,6 +43,7 @@ class EpisodePlan:
     length: int  # frames in the episode
     chunk_frames: np.ndarray  # frame indices (inside the episode) where a chunk was produced
     chunk_source: str  # SOURCE_SAMPLER or SOURCE_REBUILT
+    rows: np.ndarray | None = None  # stored rows (inside the episode) of the chunk frames when they differ (decision-frames sessions)
     split: int = TRAIN  # TRAIN or VAL, set by split_episodes
     scene: int | None = None  # scene seed when the session repeated scenes (--scene-repeats): one scene, one side of the split
 
@@ -143,8 +144,14 @@ def has_sampler_chunks(ds) -> bool:
     return "chunk.actions" in ds.meta.features and "chunk.produced" in ds.meta.features
 
 
-def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unlabelled: bool, skipped: list[str]) -> list[EpisodePlan]:
-    """Plan the episodes of one dataset from metadata and two small columns (no images)."""
+def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unlabelled: bool, skipped: list[str],
+                 session=None) -> list[EpisodePlan]:
+    """Plan the episodes of one dataset from metadata and two small columns (no images).
+
+    A session that stored decision frames only (`qgf record --frames decisions`) gives each frame's
+    control step in `control_step` and each episode's length in qgf_session.json."""
+    from qgf_core.rollouts.dataset import CONTROL_STEP
+
     ds = rec.ds
     root = Path(ds.root)
     for key in ("observation.state", "action"):
@@ -152,6 +159,12 @@ def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unla
             raise QGFError(f"{root} has no {key!r} feature; it was not recorded with the qgf feature layout.")
     sampler = has_sampler_chunks(ds)
     produced_col = np.asarray(ds.hf_dataset.with_format("numpy")["chunk.produced"]).reshape(-1) if sampler else None
+    steps_col, lengths = None, {}
+    if CONTROL_STEP in ds.meta.features:
+        if not sampler or session is None:
+            raise QGFError(f"{root} stores decision frames only but has no sampler chunks or no qgf_session.json; it cannot be aligned.")
+        steps_col = np.asarray(ds.hf_dataset.with_format("numpy")[CONTROL_STEP]).reshape(-1)
+        lengths = {e.episode_index: int(e.steps) for e in session.episodes}
     unlabelled = []
     plans = []
     scenes = _scene_seeds(root)
@@ -162,12 +175,20 @@ def plan_dataset(rec: "Recording", *, labels: dict, replan_every: int, skip_unla
             continue
         start, stop = rec.bounds(ep)
         length = stop - start
-        if sampler:
+        rows = None
+        if steps_col is not None:
+            rows = np.flatnonzero(produced_col[start:stop] > 0.5)
+            chunk_frames = steps_col[start:stop][rows].astype(np.int64)
+            if ep not in lengths:
+                raise QGFError(f"{root}: episode {ep} is not in qgf_session.json, so its length is unknown; "
+                               f"`qgf label {root} --repair` rebuilds the session, then align again.")
+            length = lengths[ep]
+        elif sampler:
             chunk_frames = np.flatnonzero(produced_col[start:stop] > 0.5)
         else:
             chunk_frames = np.arange(0, length, replan_every)
         plans.append(EpisodePlan(root, ep, label.outcome, length, chunk_frames, SOURCE_SAMPLER if sampler else SOURCE_REBUILT,
-                                 scene=scenes.get(ep)))
+                                 rows=rows, scene=scenes.get(ep)))
     if unlabelled:
         listed = ", ".join(map(str, unlabelled[:10])) + (" ..." if len(unlabelled) > 10 else "")
         if not skip_unlabelled:
@@ -273,7 +294,7 @@ def read_episode(rec: Recording, plan: EpisodePlan, cameras: list[str]) -> dict[
     """Raw state, images and chunks of an episode's chunk frames (images decoded only for those frames)."""
     ds = rec.ds
     start, stop = rec.bounds(plan.episode_index)
-    rows = (start + plan.chunk_frames).tolist()
+    rows = (start + (plan.chunk_frames if plan.rows is None else plan.rows)).tolist()
     k = len(rows)
     picked = rec.numeric[rows] if rows else {}
     out: dict[str, Any] = {"state": np.asarray(picked.get("observation.state", np.zeros((0, 1))), dtype=np.float32).reshape(k, -1)}
@@ -376,7 +397,8 @@ def align(
         opened[path] = ds = open_dataset(path)
         recordings[path] = rec = Recording(ds)
         every = _replan_every(replan_every, sessions[path])
-        plans += plan_dataset(rec, labels=read_labels(path), replan_every=every, skip_unlabelled=skip_unlabelled, skipped=skipped)
+        plans += plan_dataset(rec, labels=read_labels(path), replan_every=every, skip_unlabelled=skip_unlabelled, skipped=skipped,
+                              session=sessions[path])
     if not plans:
         raise QGFError("No labelled episodes to align; label them with `qgf label`.")
     split_episodes(plans, val_episodes, seed)

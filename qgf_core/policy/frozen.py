@@ -219,9 +219,31 @@ class FrozenPolicy:
         noise_scale: multiplies the initial noise (1.0: the stock sampler; > 1 widens the draws, an
             exploration option for critic data, recorded as its own condition).
         """
+        return self.sample_chunks([observation], [generator], critic=critic, guidance=guidance, task=task,
+                                  noise_scale=noise_scale)[0]
+
+    def sample_chunks(
+        self,
+        observations: Sequence[dict],
+        generators: Sequence[torch.Generator | None],
+        *,
+        critic: Critic | None = None,
+        guidance: GuidanceConfig | None = None,
+        task: str | None = None,
+        noise_scale: float = 1.0,
+    ) -> list[SampledChunk]:
+        """`sample_chunk` for several observations in one batched policy call (`qgf record --batch`).
+
+        Observation b's initial noise comes from generators[b] alone, drawn exactly as `sample_chunk`
+        draws it, so which other observations share the batch changes no episode's noise (the chunks
+        then agree with one-at-a-time sampling up to float rounding of batched matrix products).
+        """
+        if len(observations) != len(generators):
+            raise ValueError(f"{len(observations)} observations but {len(generators)} generators; pass one generator per observation.")
         t0 = time.perf_counter()
-        batch = self.batch_from_observations(observation, task)
-        noise = self.make_noise(candidates_per_observation(guidance, critic is not None), generator=generator)
+        batch = self.batch_from_observations(list(observations), task)
+        n_cand = candidates_per_observation(guidance, critic is not None)
+        noise = torch.cat([self.make_noise(n_cand, generator=g) for g in generators])
         if noise_scale != 1.0:
             noise = noise * float(noise_scale)
         _sync(self.device)
@@ -229,13 +251,13 @@ class FrozenPolicy:
         result = self.predict_chunk(batch, noise=noise, guidance=guidance, critic=critic)
         _sync(self.device)
         t2 = time.perf_counter()
-        actions = self.unnormalize_actions(result.chunk).detach().float().cpu().numpy()[0]
-        chunk = result.chunk.detach().float().cpu().numpy()[0]
-        diagnostics = result.diagnostics.chunk_record(0) if result.diagnostics is not None else None
+        actions = self.unnormalize_actions(result.chunk).detach().float().cpu().numpy().astype(np.float32)
+        chunks = result.chunk.detach().float().cpu().numpy().astype(np.float32)
+        records = [result.diagnostics.chunk_record(b) if result.diagnostics is not None else None for b in range(len(chunks))]
         t3 = time.perf_counter()
         timing = {"preprocess_ms": 1000 * (t1 - t0), "sample_ms": 1000 * (t2 - t1), "postprocess_ms": 1000 * (t3 - t2),
-                  "total_ms": 1000 * (t3 - t0)}
-        return SampledChunk(actions=actions.astype(np.float32), chunk=chunk.astype(np.float32), diagnostics=diagnostics, timing=timing)
+                  "total_ms": 1000 * (t3 - t0), "batch": len(chunks)}
+        return [SampledChunk(actions=actions[b], chunk=chunks[b], diagnostics=records[b], timing=dict(timing)) for b in range(len(chunks))]
 
     @torch.no_grad()
     def visual_tokens(self, batch: dict) -> Tensor:

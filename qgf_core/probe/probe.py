@@ -267,7 +267,7 @@ class Prober:
     def restores_exactly(self, state: dict) -> bool:
         """set_state() then a fresh render gives the captured observation, bit for bit."""
         self.env.set_state(state["snapshot"])
-        again = self.observation(self.env._observation())
+        again = self.observation(self.env.observe())
         return all(np.array_equal(again[k], v) for k, v in state["observation"].items())
 
     # -- rolling out

@@ -22,6 +22,7 @@ from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 _RESUME_FIELDS = (
     ("condition", "--condition"), ("beta", "--beta"), ("replan_every", "--replan-every"),
     ("timeout_s", "--timeout-s"), ("source", "--robot-config"), ("distractor", "--distractor"), ("fps", "fps"),
+    ("frames", "--frames"),
 )
 
 
@@ -70,7 +71,8 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
                 episode_index=index,
                 seed=episode_seed(stored.seed, index, stored.extra.get("scene_repeats", 1)) if stored.source == "sim" else None,
                 sim_outcome=label.outcome if label is not None and label.source != "operator" else None,
-                duration_s=round(length / stored.fps, 4), steps=length,
+                # Decision frames only: the control steps are not known here, so the stored frames stand in.
+                duration_s=round(length / stored.fps, 4), steps=length, frames=None if stored.frames == "all" else length,
             ))
     stored.episodes.sort(key=lambda e: e.episode_index)
     write_session(root, stored)
@@ -103,6 +105,8 @@ class RecordRequest:
     workers: int = 1  # simulator: parallel episode processes (episodes still seeded and written in order)
     scene_repeats: int = 1  # simulator: K consecutive episodes share a scene (each its own sampler noise)
     noise_scale: float = 1.0  # multiply the sampler's initial noise (exploration for critic data; 1: stock)
+    frames: str = "all"  # "all": store every frame; "decisions": only the frames where a chunk was produced
+    batch: int = 1  # simulator: episodes in flight per process, their decisions in one batched policy call
     remote_source: Any = None  # with `server`: the connected qgf_core.serve.client.RemoteChunkSource
     outcome_from: list[str] | None = None  # robot: scripted operator answers (tests, unattended runs)
     prompt: Callable[[str], str] | None = None  # robot: how the operator is asked (default: the terminal)
@@ -181,7 +185,6 @@ class SimEpisodeFactory:
         from qgf_core.guidance import GuidanceConfig
         from qgf_core.policy import load_policy
         from qgf_core.rollouts.sources import LocalPolicySource
-        from qgf_core.sim import BottleToBoxEnv, SimConfig
 
         device = resolve_device(self.device)
         policy = load_policy(self.policy, device=device)
@@ -189,21 +192,27 @@ class SimEpisodeFactory:
                                 guidance=GuidanceConfig.from_dict(self.guidance) if self.guidance else None)
         critic, guidance, _ = _load_critic(request, policy, device)
         source = LocalPolicySource(policy, critic=critic, guidance=guidance, seed=self.seed, noise_scale=self.noise_scale)
-        env = BottleToBoxEnv(SimConfig(image_size=self.image_size, distractor=self.distractor, timeout_s=self.timeout_s))
-        return SimEmbodiment(env), source
+        return self.embodiment(), source
+
+    def embodiment(self) -> SimEmbodiment:
+        """One more simulator (episodes in flight with --batch share the worker's policy)."""
+        from qgf_core.sim import BottleToBoxEnv, SimConfig
+
+        return SimEmbodiment(BottleToBoxEnv(SimConfig(image_size=self.image_size, distractor=self.distractor, timeout_s=self.timeout_s)))
 
 
 def _embodiment(request: RecordRequest, use_videos: bool | None):
     """(embodiment, features, robot_type)."""
     from qgf_core.rollouts.dataset import rollout_features
 
+    decisions = request.frames == "decisions"
     if request.robot_config is not None:
         from qgf_core.rollouts.robot import RobotEmbodiment, load_robot_config, make_robot, robot_features
 
         robot = make_robot(load_robot_config(request.robot_config))
         videos = True if use_videos is None else use_videos
         hw, cameras, state_names, action_names = robot_features(robot, videos)
-        features = rollout_features(cameras, state_names, action_names, use_videos=videos)
+        features = rollout_features(cameras, state_names, action_names, use_videos=videos, decision_frames=decisions)
         for key in (k for k in hw if k.startswith("observation.images.")):
             features[key] = hw[key]  # keep lerobot-record's exact camera spec (depth flag)
         prompt = request.prompt or (_scripted_prompt(request.outcome_from) if request.outcome_from else _terminal_prompt)
@@ -218,7 +227,7 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
     env = BottleToBoxEnv(SimConfig(image_size=request.image_size, distractor=request.distractor, timeout_s=request.timeout_s))
     size = (request.image_size, request.image_size)
     features = rollout_features({cam: size for cam in SIM_CAMERAS}, list(SIM_STATE_NAMES), list(SIM_ACTION_NAMES),
-                                use_videos=bool(use_videos))
+                                use_videos=bool(use_videos), decision_frames=decisions)
     return SimEmbodiment(env), features, "qgf_sim"
 
 
@@ -250,8 +259,11 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         seed = read_session(request.root).seed
     seed = 0 if seed is None else int(seed)
     parallel = request.workers > 1 and request.robot_config is None and request.server is None
+    if request.batch > 1 and (request.robot_config is not None or request.server is not None):
+        raise QGFError("--batch runs several simulator episodes against the in-process policy; leave it out with --robot-config or --server.")
     config = RecordConfig(episodes=request.episodes, seed=seed, replan_every=request.replan_every, timeout_s=request.timeout_s,
-                          scene_repeats=request.scene_repeats, workers=request.workers if parallel else 1)
+                          scene_repeats=request.scene_repeats, workers=request.workers if parallel else 1, frames=request.frames,
+                          batch=request.batch)
     if request.noise_scale != 1.0 and request.server is not None:
         raise QGFError("--noise-scale applies to the in-process sampler; leave it out with --server.")
     if not (request.noise_scale > 0) or request.noise_scale == float("inf"):
@@ -275,17 +287,17 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         session = Session(
             condition=condition, policy=policy_id, critic=critic_id, beta=beta, guidance=guidance, seed=seed,
             replan_every=request.replan_every, timeout_s=request.timeout_s, fps=FPS, source=embodiment.source,
-            distractor=request.distractor if embodiment.source == "sim" else False,
+            distractor=request.distractor if embodiment.source == "sim" else False, frames=request.frames,
             extra={k: v for k, v in {"server": request.server, "robot_type": robot_type,
                                      "robot_config": str(request.robot_config) if request.robot_config else None,
                                      "scene_repeats": request.scene_repeats if request.scene_repeats != 1 else None,
                                      "noise_scale": request.noise_scale if request.noise_scale != 1.0 else None}.items() if v},
             qgf_version=__version__,
         )
-        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume)
-        if request.resume:
+        if request.resume:  # settings first: a mismatch is named by its option before the dataset is opened
             session = resume_session(request.root, session, request.seed)
-        else:
+        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume)
+        if not request.resume:
             write_session(request.root, session)  # a session file from the start, so --resume works after a kill
         with progress(console) as bar:
             task = bar.add_task(f"record {request.root.name}", total=config.episodes, info="0 successes")
@@ -298,8 +310,13 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                 rate = (figures.steps + frames) / max(figures.wall_s + wall_s, 1e-9)
                 bar.update(task, info=f"{figures.successes} successes, {rate:.0f} steps/s (episode frame {frames})")
 
+            more = None
+            if config.batch > 1:
+                def more():
+                    return _embodiment(request, request.video)[0]
             return record_session(embodiment, source, writer, session, config, on_episode=on_episode,
-                                  on_frame=None if parallel else on_frame, episode_factory=factory)
+                                  on_frame=None if parallel or config.batch > 1 else on_frame, episode_factory=factory,
+                                  embodiment_factory=more)
     finally:
         for part in (embodiment, source):
             close = getattr(part, "close", None)

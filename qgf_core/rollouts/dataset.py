@@ -38,6 +38,7 @@ from qgf_core.errors import QGFError
 FPS = 15
 CHUNK_SIZE = 50
 CHUNK_KEYS = ("chunk.actions", "chunk.produced", "chunk.q_unguided", "chunk.q_guided")
+CONTROL_STEP = "control_step"  # decision-frames datasets: the episode's control step (15 Hz) a stored frame was seen at
 INFO_FILE = Path("meta") / "info.json"
 
 
@@ -71,21 +72,30 @@ def rollout_features(
     *,
     use_videos: bool = False,
     chunk_size: int = CHUNK_SIZE,
+    decision_frames: bool = False,
 ) -> dict[str, dict]:
-    """Feature spec: `observation.images.<camera>` (H, W, 3), state, action, and the chunk features."""
+    """Feature spec: `observation.images.<camera>` (H, W, 3), state, action, and the chunk features.
+
+    decision_frames: the session stores only the frames where a chunk was produced; each then carries
+    `control_step`, its step in the episode (lerobot numbers stored frames 0, 1, 2, ... itself).
+    """
     features: dict[str, dict] = {}
     for name, (height, width) in cameras.items():
         features[f"observation.images.{name}"] = camera_feature(height, width, use_videos)
     features["observation.state"] = {"dtype": "float32", "shape": (len(state_names),), "names": list(state_names)}
     features["action"] = {"dtype": "float32", "shape": (len(action_names),), "names": list(action_names)}
     features.update(chunk_features(len(action_names), chunk_size))
+    if decision_frames:
+        features[CONTROL_STEP] = {"dtype": "int64", "shape": (1,), "names": None}
     return features
 
 
-def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any | None", task: str) -> dict:
+def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any | None", task: str,
+                  control_step: int | None = None) -> dict:
     """One dataset frame from the policy-keyed observation, the executed action and the chunk (if produced).
 
-    `chunk` is a `ChunkOutput` (or None on frames that executed an older chunk's actions).
+    `chunk` is a `ChunkOutput` (or None on frames that executed an older chunk's actions);
+    `control_step`: the frame's step in the episode, for sessions that store decision frames only.
     """
     action = np.asarray(action, dtype=np.float32)
     frame = {key: value for key, value in observation.items() if key.startswith("observation.images.")}
@@ -103,6 +113,8 @@ def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any |
         frame["chunk.produced"] = np.ones(1, dtype=np.float32)
         frame["chunk.q_unguided"] = _scalar(diagnostics.get("q_unguided"))
         frame["chunk.q_guided"] = _scalar(diagnostics.get("q_guided"))
+    if control_step is not None:
+        frame[CONTROL_STEP] = np.array([control_step], dtype=np.int64)
     frame["task"] = task
     return frame
 

@@ -3,8 +3,10 @@
 Per episode, top to bottom:
   1. reset the scene with the episode seed (session seed + episode index) and reseed the source;
   2. ask the source for a chunk, execute its first `replan_every` actions, then ask again;
-  3. record every frame: both images, the state, the executed action, and on frames where a chunk
-     was produced the sampler's normalized chunk with its flag and guidance diagnostics;
+  3. record every frame (`frames="all"`): both images, the state, the executed action, and on frames
+     where a chunk was produced the sampler's normalized chunk with its flag and guidance diagnostics;
+     or only the decision frames (`frames="decisions"`), each with its control step, and then the
+     cameras are rendered only there (what `qgf align` reads, at a fraction of the cost);
   4. stop at success / failure (simulator or operator) or at the timeout: `timeout_s` from the first
      motion, i.e. the first action of the first chunk (the paper's clock);
   5. save the episode (dataset finalized on disk), label it, append it to `qgf_session.json`.
@@ -20,7 +22,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Generator, Iterator, Protocol
 
 import numpy as np
 
@@ -33,6 +35,7 @@ from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
 from qgf_core.sim.configuration_sim import TASK
 
 GUIDANCE_LOG = "qgf_guidance.json"  # per-chunk guidance diagnostics beside the dataset
+FRAME_MODES = ("all", "decisions")  # what a session stores: every frame, or the frames where a chunk was produced
 
 
 @dataclass
@@ -47,6 +50,8 @@ class RecordConfig:
     task: str = TASK  # language instruction given to the policy
     scene_repeats: int = 1  # simulator: K episodes in a row share a scene, each with its own sampler noise
     workers: int = 1  # simulator: episodes run in this many processes, written in episode order
+    frames: str = "all"  # "all": store every frame; "decisions": only frames where a chunk was produced
+    batch: int = 1  # simulator: episodes in flight per process, their decisions asked of the policy in one call
 
     def __post_init__(self) -> None:
         if self.scene_repeats < 1:
@@ -59,6 +64,10 @@ class RecordConfig:
             raise QGFError(f"--replan-every must be between 1 and 50 actions of a 50-step chunk (got {self.replan_every}).")
         if self.timeout_s <= 0:
             raise QGFError(f"--timeout-s must be positive (got {self.timeout_s:g}).")
+        if self.batch < 1:
+            raise QGFError(f"--batch must be at least 1 (got {self.batch}).")
+        if self.frames not in FRAME_MODES:
+            raise QGFError(f"--frames must be one of {', '.join(FRAME_MODES)} (got {self.frames!r}).")
 
 
 class Embodiment(Protocol):
@@ -69,7 +78,7 @@ class Embodiment(Protocol):
     episode_index: int  # index of the episode being recorded (set by the loop, shown to the operator)
 
     def reset(self, seed: int) -> dict[str, Any]: ...  # policy-keyed observation of the new episode
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], str | None]: ...  # next observation, outcome if decided
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any] | None, str | None]: ...  # next observation (None when not asked for), outcome if decided
     def clock(self) -> float: ...  # seconds on the episode's clock (sim time or wall time)
     def stop_requested(self, elapsed_s: float) -> bool: ...  # the operator ended the episode early
     def final_outcome(self, outcome: str | None, steps: int) -> tuple[str, str]: ...  # (outcome, label source)
@@ -120,8 +129,11 @@ class SimEmbodiment:
         obs, _ = self.env.reset(seed=seed)
         return policy_observation(obs["pixels"], obs["agent_pos"])
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], str | None]:
-        obs, _, _, _, info = self.env.step(action)
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any] | None, str | None]:
+        _, _, _, info = self.env.advance(action)
+        if not observe:  # nobody looks at this frame: skip the two camera renders
+            return None, info["outcome"]
+        obs = self.env.observe()
         return policy_observation(obs["pixels"], obs["agent_pos"]), info["outcome"]
 
     def clock(self) -> float:
@@ -137,36 +149,39 @@ class SimEmbodiment:
         self.env.close()
 
 
-def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: int, config: RecordConfig,
-                on_frame: Callable[[int, float], None] | None = None, noise: int | None = None) -> EpisodeResult:
-    """One episode into the writer's buffer (not saved yet). See the module docstring for the steps.
-
-    seed: the scene seed; noise: the sampler-noise seed (default: the scene seed).
+def episode_loop(embodiment: Embodiment, writer, *, seed: int, config: RecordConfig,
+                 on_frame: Callable[[int, float], None] | None = None) -> Generator[dict[str, Any], ChunkOutput, EpisodeResult]:
+    """One episode into the writer's buffer (not saved yet), as a coroutine: it yields each observation
+    the policy must decide on and is sent the chunk back, so one driver can run episodes one at a time
+    (`run_episode`) and another several in lockstep with batched decisions (`run_episodes_batched`).
+    Returns the EpisodeResult. See the module docstring for the steps; seed: the scene seed.
     """
     started = time.perf_counter()
     observation = embodiment.reset(seed)
-    start_episode = getattr(source, "start_episode", None)
-    if start_episode is not None:
-        start_episode(seed if noise is None else noise)
     queue: list[np.ndarray] = []
     result = EpisodeResult(outcome="timeout", label_source="clock", steps=0, duration_s=0.0, first_motion_frame=0)
     clock_start: float | None = None
     outcome: str | None = None
+    every_frame = config.frames == "all"
     frame = 0
     while True:
         chunk: ChunkOutput | None = None
         if not queue:
-            chunk = source.next_chunk(observation, config.task)
+            chunk = yield observation
             queue = list(np.asarray(chunk.actions, dtype=np.float32)[: config.replan_every])
             result.chunk_frames.append(frame)
             if chunk.diagnostics:
                 result.diagnostics.append({"frame_index": frame, **chunk.diagnostics})
         action = queue.pop(0)
-        writer.add_frame(rollout_frame(observation, action, chunk, config.task))
+        if every_frame:
+            writer.add_frame(rollout_frame(observation, action, chunk, config.task))
+        elif chunk is not None:
+            writer.add_frame(rollout_frame(observation, action, chunk, config.task, control_step=frame))
         if clock_start is None:  # the first action of the first chunk: the robot starts to move
             clock_start = embodiment.clock()
             result.first_motion_frame = frame
-        observation, outcome = embodiment.step(action)
+        # The next frame is looked at when it is stored or when the policy decides there (queue empty).
+        observation, outcome = embodiment.step(action, observe=every_frame or not queue)
         frame += 1
         if on_frame is not None and frame % config.fps == 0:  # about once per second of episode
             on_frame(frame, time.perf_counter() - started)
@@ -186,6 +201,74 @@ def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: in
         result.outcome, result.label_source = embodiment.final_outcome(outcome, frame)
     result.wall_s = time.perf_counter() - started
     return result
+
+
+def run_episode(embodiment: Embodiment, source: ChunkSource, writer, *, seed: int, config: RecordConfig,
+                on_frame: Callable[[int, float], None] | None = None, noise: int | None = None) -> EpisodeResult:
+    """One episode, its chunks asked of `source` one at a time. seed: the scene seed; noise: the
+    sampler-noise seed (default: the scene seed)."""
+    loop = episode_loop(embodiment, writer, seed=seed, config=config, on_frame=on_frame)
+    observation = next(loop)  # the scene is reset
+    start_episode = getattr(source, "start_episode", None)
+    if start_episode is not None:
+        start_episode(seed if noise is None else noise)
+    try:
+        while True:
+            observation = loop.send(source.next_chunk(observation, config.task))
+    except StopIteration as done:
+        return done.value
+
+
+class FrameBuffer:
+    """Stands in for the dataset writer while an episode runs beside others: keeps its frames until it is its turn."""
+
+    def __init__(self):
+        self.frames: list[dict] = []
+
+    def add_frame(self, frame: dict) -> None:
+        self.frames.append(frame)
+
+
+def run_episodes_batched(embodiments: list[Embodiment], source, jobs: list[tuple[int, int, int]], config: RecordConfig,
+                         finished: Callable[[int, FrameBuffer, EpisodeResult], None]) -> None:
+    """Episodes `jobs` ((index, scene seed, noise seed), in order) with len(embodiments) of them in flight:
+    whenever the episodes in flight all wait for a decision (they always do together: each runs until
+    its next one), the policy is asked once for all their chunks (`source.next_chunks`). Each episode
+    draws its noise from its own lane's generator, reseeded as the serial loop reseeds it, so its chunks
+    do not depend on the others in the batch. `finished` gets the episodes strictly in job order."""
+    lanes = [source.fork() for _ in embodiments]
+    todo = iter(jobs)
+    active: dict[int, list] = {}  # lane -> [job, loop, buffer, observation waiting for a chunk]
+    done: dict[int, tuple] = {}
+    order = [job[0] for job in jobs]
+
+    def start(lane: int) -> None:
+        job = next(todo, None)
+        if job is None:
+            return
+        index, scene, noise = job
+        embodiments[lane].episode_index = index
+        buffer = FrameBuffer()
+        loop = episode_loop(embodiments[lane], buffer, seed=scene, config=config)
+        observation = next(loop)
+        lanes[lane].start_episode(noise)
+        active[lane] = [job, loop, buffer, observation]
+
+    for lane in range(len(embodiments)):
+        start(lane)
+    while active:
+        waiting = sorted(active)
+        chunks = source.next_chunks([lanes[k] for k in waiting], [active[k][3] for k in waiting], config.task)
+        for lane, chunk in zip(waiting, chunks):
+            try:
+                active[lane][3] = active[lane][1].send(chunk)
+            except StopIteration as stop:
+                job, _, buffer, _ = active.pop(lane)
+                done[job[0]] = (buffer, stop.value)
+                start(lane)
+        while order and order[0] in done:  # write in episode order, as the serial loop would
+            index = order.pop(0)
+            finished(index, *done.pop(index))
 
 
 @contextlib.contextmanager
@@ -249,6 +332,7 @@ def save_episode(root: Path, writer, session: Session, result: EpisodeResult, se
             duration_s=round(result.duration_s, 4),
             steps=result.steps,
             first_motion_frame=result.first_motion_frame,
+            frames=None if session.frames == "all" else len(result.chunk_frames),
         )
         session.episodes.append(record)
         write_session(root, session)
@@ -279,12 +363,16 @@ def record_session(
     on_episode: Callable[[SessionProgress], None] | None = None,
     on_frame: Callable[[SessionProgress, int, float], None] | None = None,
     episode_factory: Callable[[], tuple[Embodiment, ChunkSource]] | None = None,
+    embodiment_factory: Callable[[], Embodiment] | None = None,
 ) -> SessionProgress:
     """Record `config.episodes` episodes after those already in the dataset; returns the figures.
 
     With `config.workers > 1` and an `episode_factory` (a picklable callable that builds an
     (embodiment, source) pair in a fresh process), episodes run in parallel worker processes; they
     are seeded like the serial loop and written in episode order, so the dataset is the same.
+    With `config.batch > 1` and an `embodiment_factory` (more simulators), that many episodes run in
+    lockstep here (in each worker with `workers > 1`) and their decisions are batched
+    (`run_episodes_batched`); the source must offer `fork` and `next_chunks` (LocalPolicySource does).
     """
     root = writer.root
     figures = SessionProgress()
@@ -305,6 +393,9 @@ def record_session(
 
             record_parallel(writer, config, episode_factory, finished)
             return figures
+        if config.batch > 1 and embodiment_factory is not None:
+            record_batched(embodiment, embodiment_factory, source, writer, config, finished)
+            return figures
         for _ in range(config.episodes):
             index = writer.num_episodes
             embodiment.episode_index = index
@@ -318,3 +409,33 @@ def record_session(
                 raise
             finished(result, scene if embodiment.source == "sim" else None)
     return figures
+
+
+def record_batched(embodiment: Embodiment, embodiment_factory: Callable[[], Embodiment], source, writer, config: RecordConfig,
+                   finished: Callable[[EpisodeResult, int | None], None]) -> None:
+    """`config.episodes` episodes, `config.batch` of them in flight in this process, written in order."""
+    first = writer.num_episodes
+    jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i)) for i in range(first, first + config.episodes)]
+    embodiments = [embodiment] + [embodiment_factory() for _ in range(min(config.batch, len(jobs)) - 1)]
+    last = [time.perf_counter()]
+
+    def write(index: int, buffer: FrameBuffer, result: EpisodeResult) -> None:
+        try:
+            for frame in buffer.frames:
+                writer.add_frame(frame)
+        except BaseException:
+            writer.discard_episode()
+            raise
+        # Episodes in flight overlap: count each one's wall time from the previous episode's end, so the
+        # figures' steps per second stay true.
+        now = time.perf_counter()
+        result.wall_s, last[0] = now - last[0], now
+        finished(result, jobs[index - first][1])
+
+    try:
+        run_episodes_batched(embodiments, source, jobs, config, write)
+    finally:
+        for extra in embodiments[1:]:
+            close = getattr(extra, "close", None)
+            if close is not None:
+                close()

@@ -721,8 +721,8 @@ def check_consistency(root: Path) -> ConsistencyReport:
             problems.append(f"{SESSION_FILE} lists episodes {_ranges(listed)}, the dataset holds {_ranges(range(keep))}.")
         for e in scan.session.episodes:
             row = scan.rows.get(e.episode_index)
-            if row is not None and e.episode_index < keep and e.steps != row.length:
-                problems.append(f"episode {e.episode_index}: {SESSION_FILE} says {e.steps} frames, the dataset holds {row.length}.")
+            if row is not None and e.episode_index < keep and e.stored_frames != row.length:
+                problems.append(f"episode {e.episode_index}: {SESSION_FILE} says {e.stored_frames} frames, the dataset holds {row.length}.")
         if int(info.get("fps", scan.session.fps)) != scan.session.fps:
             problems.append(f"{SESSION_FILE} says {scan.session.fps} fps, {INFO} says {info.get('fps')}.")
     unlabelled = [i for i in range(keep) if i not in scan.labels]

@@ -150,14 +150,14 @@ class RobotEmbodiment:
         self._last_send = None
         return self._observation()
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], str | None]:
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any] | None, str | None]:
         from lerobot.utils.robot_utils import precise_sleep
 
         if self._last_send is not None:  # at most fps actions per second; a slow chunk is not caught up in a burst
             precise_sleep(self._last_send + 1.0 / self.fps - time.perf_counter())
         self._last_send = time.perf_counter()
         self.robot.send_action({name: float(action[i]) for i, name in enumerate(self.action_names)})
-        return self._observation(), None
+        return (self._observation() if observe else None), None
 
     def clock(self) -> float:
         return time.perf_counter() - self._start

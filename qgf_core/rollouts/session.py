@@ -24,8 +24,14 @@ class EpisodeRecord:
     seed: int | None = None  # simulator seed of the episode (None on a real robot)
     sim_outcome: str | None = None  # outcome decided by the simulator / clock, None if the operator decides
     duration_s: float | None = None  # seconds from the first motion to the end (the paper's clock)
-    steps: int = 0  # control steps recorded
+    steps: int = 0  # control steps the episode ran (frames stored too, unless the session stores decisions only)
     first_motion_frame: int = 0  # frame at which the clock started
+    frames: int | None = None  # frames stored in the dataset when fewer than `steps` (decision frames only); None: steps
+
+    @property
+    def stored_frames(self) -> int:
+        """Frames this episode holds in the dataset."""
+        return self.steps if self.frames is None else self.frames
 
 
 @dataclass
@@ -41,6 +47,7 @@ class Session:
     fps: int = 15  # control rate
     source: str = "sim"  # "sim" or "robot"
     distractor: bool = False  # simulator tape-measure distractor
+    frames: str = "all"  # "all": every control step is a dataset frame; "decisions": only steps where a chunk was produced
     extra: dict[str, Any] = field(default_factory=dict)  # anything else worth keeping (server address, robot type)
     qgf_version: str = ""  # version that wrote the session
     episodes: list[EpisodeRecord] = field(default_factory=list)

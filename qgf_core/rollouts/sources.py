@@ -66,3 +66,14 @@ class LocalPolicySource:
         out = self.policy.sample_chunk(observation, self.generator, critic=self.critic, guidance=self.guidance,
                                        task=task, noise_scale=self.noise_scale)
         return ChunkOutput(actions=out.actions, chunk=out.chunk, diagnostics=out.diagnostics)
+
+    # ----- batched decisions (`qgf record --batch K`): K episodes, one policy call per round of decisions
+    def fork(self) -> "LocalPolicySource":
+        """A lane for one more episode in flight: the same policy, critic and guidance, its own noise generator."""
+        return LocalPolicySource(self.policy, critic=self.critic, guidance=self.guidance, noise_scale=self.noise_scale)
+
+    def next_chunks(self, lanes: list["LocalPolicySource"], observations: list[dict[str, Any]], task: str) -> list[ChunkOutput]:
+        """One chunk per (lane, observation) in one batched call; each lane's noise comes from its own generator."""
+        outs = self.policy.sample_chunks(observations, [lane.generator for lane in lanes], critic=self.critic,
+                                         guidance=self.guidance, task=task, noise_scale=self.noise_scale)
+        return [ChunkOutput(actions=o.actions, chunk=o.chunk, diagnostics=o.diagnostics) for o in outs]

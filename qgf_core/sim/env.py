@@ -202,10 +202,19 @@ class BottleToBoxEnv(gym.Env):
         self._knocked_over_steps = 0
         self._gripper_closed = False
         self._outcome, self._failure_reason = None, None
-        return self._observation(), self._info(is_success=False)
+        return self.observe(), self._info(is_success=False)
 
     # ----- stepping and outcomes ---------------------------------------------------------------
     def step(self, action):
+        reward, terminated, truncated, info = self.advance(action)
+        return self.observe(), reward, terminated, truncated, info
+
+    def advance(self, action) -> tuple[float, bool, bool, dict[str, Any]]:
+        """`step` without the observation: (reward, terminated, truncated, info).
+
+        Rendering both cameras is most of a step's cost, and a chunk policy looks at the scene only when
+        it decides; the recorder calls this between decisions and `observe()` at them. Physics and
+        outcomes are the same either way (rendering only reads the state)."""
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (8,):
             raise ValueError(f"action must have 8 values (7 joint targets + gripper), got shape {action.shape}")
@@ -231,7 +240,7 @@ class BottleToBoxEnv(gym.Env):
                 self._outcome, self._failure_reason = "timeout", "timeout"
         terminated = self._outcome in ("success", "failure")
         truncated = self._outcome == "timeout"
-        return self._observation(), (1.0 if success else 0.0), terminated, truncated, self._info(is_success=success)
+        return (1.0 if success else 0.0), terminated, truncated, self._info(is_success=success)
 
     def bottle_in_box(self) -> bool:
         """The bottle's centre is over the box's inner footprint and its lowest point is down in the box
@@ -285,7 +294,8 @@ class BottleToBoxEnv(gym.Env):
             images[camera] = self._renderer.render()
         return images
 
-    def _observation(self) -> dict[str, Any]:
+    def observe(self) -> dict[str, Any]:
+        """The observation of the current state: both camera images and the joint state."""
         return {"pixels": self.render_cameras(), "agent_pos": self.agent_pos()}
 
     def _info(self, is_success: bool) -> dict[str, Any]:
