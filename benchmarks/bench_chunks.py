@@ -109,7 +109,8 @@ def main() -> None:
     set_threads(args.threads)
     from qgf_core.chunks.align import align
     from qgf_core.chunks.extract import extract
-    from qgf_core.policy import build_tiny_policy, load_policy
+    from qgf_core.policy.loading import load_policy
+    from qgf_core.policy.tiny import build_tiny_policy
 
     with tempfile.TemporaryDirectory(prefix="bench_chunks_") as tmp:
         tmp = Path(tmp)

@@ -89,7 +89,7 @@ def bench_policy(label: str, policy, reps: int, warmup: int, seed: int = 0, best
 
     from qgf_core.critic.configuration_critic import CriticConfig
     from qgf_core.critic.modeling_critic import build_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     torch.manual_seed(seed)
     critic = build_critic(CriticConfig(), policy.state_dim, policy.token_shape, policy.action_dim, policy.chunk_size).eval()
@@ -160,7 +160,11 @@ def main() -> None:
     }
     print(f"import times: {result['import_s']}")
 
-    from qgf_core.policy import FrozenPolicy, build_tiny_policy, load_policy, make_smolvla
+    from qgf_core.policy.frozen import FrozenPolicy
+
+    from qgf_core.policy.loading import load_policy
+
+    from qgf_core.policy.tiny import build_tiny_policy, make_smolvla
     from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES
 
     if not args.skip_tiny:

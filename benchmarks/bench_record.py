@@ -42,7 +42,8 @@ class TimedSource:
 
 
 def load_policy_for_bench(spec: str | None, work: Path):
-    from qgf_core.policy import build_tiny_policy, load_policy, shipped_policy_dir
+    from qgf_core.policy.loading import load_policy, shipped_policy_dir
+    from qgf_core.policy.tiny import build_tiny_policy
 
     if spec is None and (shipped_policy_dir() / "config.json").is_file():
         return load_policy(None, device="cpu"), "shipped base policy"
@@ -56,7 +57,11 @@ def critic_for_bench(spec: str | None, policy, work: Path) -> tuple[Path, str]:
         return Path(spec), spec
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
     critic = build_critic(CriticConfig(), policy.state_dim, policy.token_shape, policy.action_dim)
@@ -79,13 +84,14 @@ def main() -> None:
 
     set_threads(args.threads)
     from qgf_core import __version__
-    from qgf_core.critic import critic_identity, load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import critic_identity, load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
     from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
     from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES

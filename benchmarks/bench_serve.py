@@ -63,9 +63,12 @@ def main() -> None:
     import torch
 
     set_threads(args.threads)
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
-    from qgf_core.guidance import GuidanceConfig
-    from qgf_core.policy import build_tiny_policy, load_policy
+    from qgf_core.critic.artifact import save_critic
+    from qgf_core.critic.configuration_critic import CriticConfig
+    from qgf_core.critic.modeling_critic import build_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
+    from qgf_core.policy.loading import load_policy
+    from qgf_core.policy.tiny import build_tiny_policy
     from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.serve import ServeConfig
     from qgf_core.serve.client import RemoteChunkSource
@@ -140,7 +143,7 @@ def main() -> None:
 
     payload = {
         "benchmark": "serve",
-        "policy": "tiny offline SmolVLA (qgf_core.policy.build_tiny_policy defaults)",
+        "policy": "tiny offline SmolVLA (qgf_core.policy.tiny.build_tiny_policy defaults)",
         "critic": f"ChunkCritic width {args.critic_dim}, {args.critic_layers} layers (paper: 256, 3), random weights",
         "guidance": guidance.to_dict(),
         "device": args.device,

@@ -20,7 +20,8 @@ from _common import environment, parser, write_result
 
 
 def run(config, seeds) -> dict:
-    from qgf_core.sim import BottleToBoxEnv, ScriptedExpert
+    from qgf_core.sim.env import BottleToBoxEnv
+    from qgf_core.sim.expert import ScriptedExpert
 
     env = BottleToBoxEnv(config)
     expert = ScriptedExpert(env)
@@ -81,7 +82,7 @@ def main() -> None:
     ap.add_argument("--compare-episodes", type=int, default=3, help="episodes per side-by-side setting (0: skip)")
     args = ap.parse_args()
 
-    from qgf_core.sim import SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
     from qgf_core.sim.rendering import select_backend
 
     backend = select_backend()

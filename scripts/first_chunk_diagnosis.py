@@ -162,7 +162,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5, help="classifier seeds per training-set size")
     args = ap.parse_args()
 
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
     from qgf_core.probe.configuration_probe import ProbeConfig
     from qgf_core.probe.probe import Prober, plan_states, read_probe_result
 

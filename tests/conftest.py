@@ -1,7 +1,7 @@
 """Shared fixtures. Heavy imports (torch, lerobot) happen inside fixtures, only for tests that use them.
 
 `tiny_policy_dir`: a tiny SmolVLA checkpoint (random weights, unit statistics) built once per session,
-offline. `tiny_policy`: that checkpoint loaded as a `qgf_core.policy.FrozenPolicy` on CPU.
+offline. `tiny_policy`: that checkpoint loaded as a `qgf_core.policy.frozen.FrozenPolicy` on CPU.
 `tiny_observation`: one raw observation (uint8 64x64 images per camera, robot-unit state).
 """
 
@@ -19,14 +19,14 @@ def tiny_policy_dir(tmp_path_factory):
     import torch
 
     torch.set_num_threads(1)
-    from qgf_core.policy import build_tiny_policy
+    from qgf_core.policy.tiny import build_tiny_policy
 
     return build_tiny_policy(tmp_path_factory.mktemp("tiny_policy") / "tiny_smolvla", seed=0)
 
 
 @pytest.fixture(scope="session")
 def tiny_policy(tiny_policy_dir):
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     return load_policy(tiny_policy_dir, device="cpu")
 

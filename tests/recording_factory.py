@@ -95,7 +95,7 @@ def stats_policy_dir(base: str | Path) -> Path:
     """Build (once per pytest session: `base` is the session's basetemp) a tiny SmolVLA with known statistics."""
     import torch
 
-    from qgf_core.policy import build_tiny_policy
+    from qgf_core.policy.tiny import build_tiny_policy
 
     torch.set_num_threads(1)
     out = Path(base) / "stats_policy" / "tiny_stats_smolvla"

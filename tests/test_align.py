@@ -28,7 +28,7 @@ EXPECTED = {
 
 @pytest.fixture(scope="session")
 def policy(tmp_path_factory):
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     return load_policy(stats_policy_dir(tmp_path_factory.getbasetemp()), device="cpu")
 

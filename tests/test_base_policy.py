@@ -41,8 +41,9 @@ def test_loads_offline_from_a_copied_install_and_produces_a_chunk_for_a_sim_obse
     shutil.copytree(Path(qgf_core.__file__).parent, site / "qgf_core", ignore=shutil.ignore_patterns("__pycache__"))
     script = """
 import numpy as np, torch, qgf_core
-from qgf_core.policy import load_policy
-from qgf_core.sim import BottleToBoxEnv, SimConfig, TASK
+from qgf_core.policy.loading import load_policy
+from qgf_core.sim.configuration_sim import SimConfig, TASK
+from qgf_core.sim.env import BottleToBoxEnv
 assert qgf_core.__file__.startswith(SITE), qgf_core.__file__
 policy = load_policy(None, device="cpu")
 env = BottleToBoxEnv(SimConfig())

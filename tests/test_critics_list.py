@@ -21,7 +21,7 @@ QUALITY = {"auroc": 0.8125, "q_terminal_failure": -0.0312, "q_reward": 0.91, "ac
 def data(tmp_path_factory):
     import torch
 
-    from qgf_core.critic.trainer import train_critic
+    from qgf_core.critic_training.trainer import train_critic
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("critics_list")
@@ -46,7 +46,7 @@ def data(tmp_path_factory):
 
 
 def test_lists_newest_first_with_every_quality_figure(data):
-    from qgf_core.critic.listing import list_critics, quality_keys
+    from qgf_core.critic_training.listing import list_critics, quality_keys
 
     entries = list_critics(data)
     by_name = {e.name: e for e in entries}
@@ -107,7 +107,7 @@ def test_critics_scored_on_one_held_out_store(data, tmp_path):
     from chunk_store_factory import make_chunk_store
 
     from qgf_cli.main import app
-    from qgf_core.critic.quality import critic_quality
+    from qgf_core.critic_training.quality import critic_quality
 
     held_out = make_chunk_store(tmp_path / "held_out.h5", episodes=8, token_shape=(8, 16), scene_repeats=2, val_every=2, seed=5)
     before = (data / "critics" / "new" / "config.json").read_text()

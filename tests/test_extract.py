@@ -17,7 +17,7 @@ EPISODES = [(60, "success"), (40, "failure"), (50, "timeout")]  # replan 10 -> 6
 
 @pytest.fixture(scope="session")
 def policy(tmp_path_factory):
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     torch.set_num_threads(1)
     return load_policy(stats_policy_dir(tmp_path_factory.getbasetemp()), device="cpu")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from qgf_core.errors import QGFError
-from qgf_core.guidance import GuidanceConfig
+from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 B = 2
 

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-from qgf_core.critic.iql import IQLMember, expectile_loss, iql_step, scheduled_lr, soft_update, td_target
+from qgf_core.critic_training.iql import IQLMember, expectile_loss, iql_step, scheduled_lr, soft_update, td_target
 
 torch.set_num_threads(1)
 

@@ -40,7 +40,11 @@ def _run(args, cwd=REPO, timeout=600):
 def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
     p = tiny_policy
@@ -121,7 +125,7 @@ def test_lerobot_discovers_the_three_plugins_in_a_fresh_process():
 def test_guidance_off_is_stock_smolvla_bit_for_bit(tiny_policy_dir, critic_dir, tmp_path, monkeypatch):
     import torch
 
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     stock, pre, post = _stock_smolvla(Path(tiny_policy_dir), monkeypatch)
     unguided = [_export(tmp_path / "frozen", policy=str(tiny_policy_dir)),
@@ -150,8 +154,8 @@ def test_guided_folder_runs_the_guided_sampler(tiny_policy, tiny_policy_dir, cri
     """Same noise: the folder's chunk is FrozenPolicy.predict_chunk's guided chunk, and differs from the unguided one."""
     import torch
 
-    from qgf_core.critic import load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     guidance = GuidanceConfig(beta=0.05, diagnose_unguided=False)
     policy, qpre, qpost = _qgf_policy(_export(tmp_path / "guided", policy=str(tiny_policy_dir), critic=critic_dir, guidance=guidance))
@@ -201,8 +205,12 @@ def base_critic_dir(tmp_path_factory):
     """A small random critic for the shipped base policy (the fingerprint check passes; the values are arbitrary)."""
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
-    from qgf_core.policy import load_policy
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
+    from qgf_core.policy.loading import load_policy
 
     p = load_policy(None, device="cpu")
     torch.manual_seed(0)
@@ -214,7 +222,7 @@ def base_critic_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def guided_folder(base_critic_dir, tmp_path_factory):
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     return _export(tmp_path_factory.mktemp("policies") / "guided", critic=base_critic_dir, guidance=GuidanceConfig(beta=0.5))
 

@@ -62,7 +62,7 @@ def test_frozen_attributes(tiny_policy):
 def test_round_trip_from_another_directory_gives_identical_chunks(tiny_policy_dir, tiny_policy, tiny_observation, tmp_path, monkeypatch):
     import torch
 
-    from qgf_core.policy import load_policy, policy_identity
+    from qgf_core.policy.loading import load_policy, policy_identity
 
     moved = tmp_path / "elsewhere" / "copy"
     shutil.copytree(tiny_policy_dir, moved)
@@ -83,7 +83,9 @@ def test_round_trip_from_another_directory_gives_identical_chunks(tiny_policy_di
 def test_saved_weights_equal_in_memory_model(tiny_policy, tiny_observation):
     import torch
 
-    from qgf_core.policy import FrozenPolicy, make_tiny_smolvla
+    from qgf_core.policy.frozen import FrozenPolicy
+
+    from qgf_core.policy.tiny import make_tiny_smolvla
 
     fresh = FrozenPolicy(*make_tiny_smolvla(seed=0), device="cpu")
     noise = tiny_policy.make_noise(1, torch.Generator().manual_seed(0))
@@ -125,7 +127,9 @@ def test_noise_of_action_dim_is_zero_padded(tiny_policy, tiny_observation):
 def test_normalization_uses_the_policy_statistics_and_inverts():
     import torch
 
-    from qgf_core.policy import FrozenPolicy, make_tiny_smolvla
+    from qgf_core.policy.frozen import FrozenPolicy
+
+    from qgf_core.policy.tiny import make_tiny_smolvla
 
     stats = {
         "observation.state": {"mean": np.arange(8, dtype=np.float32), "std": np.full(8, 2.0, np.float32)},
@@ -158,7 +162,7 @@ def test_bad_observations_get_one_sentence(tiny_policy, tiny_observation):
 
 
 def test_missing_path_unknown_hub_id_and_no_shipped_policy(tmp_path):
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
     from qgf_core.policy.loading import shipped_policy_dir
 
     with pytest.raises(QGFError, match="does not exist") as e:

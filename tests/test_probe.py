@@ -20,7 +20,7 @@ import pytest
 from scipy.stats import spearmanr
 
 from qgf_core.errors import QGFError
-from qgf_core.probe import ProbeConfig
+from qgf_core.probe.configuration_probe import ProbeConfig
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S, REPLAN = 3.0, 20
@@ -57,7 +57,8 @@ def tiny_probe(prober, tmp_path_factory):
 
 def test_restored_state_gives_the_same_observation_and_rollout(prober):
     from qgf_core.probe.probe import plan_states
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
 
     _, specs = plan_states(_config())
     state = prober.fresh_state(specs[0])
@@ -160,7 +161,11 @@ def _probe_with_critic(prober, tmp_path):
     """A one-state probe scored by a tiny random critic: (critic dir, probe JSON, payload)."""
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, load_critic, save_critic
+    from qgf_core.critic.artifact import load_critic, save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import Prober, run_probe
 
     policy = prober.policy
@@ -186,7 +191,11 @@ def test_probe_with_a_critic_scores_every_chunk(prober, tmp_path):
 def test_rescoring_reuses_the_outcomes_and_reproduces_the_same_critic(prober, tmp_path):
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import rescore_probe
 
     critic_dir, truth, payload = _probe_with_critic(prober, tmp_path)
@@ -226,7 +235,8 @@ def test_probe_of_a_recorded_session_replays_it_exactly(prober, tmp_path):
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
 
     root = tmp_path / "raw" / "heldout"
     features = rollout_features({cam: (64, 64) for cam in SIM_CAMERAS}, list(SIM_STATE_NAMES), list(SIM_ACTION_NAMES))

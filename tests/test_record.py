@@ -215,7 +215,11 @@ def test_killed_process_mid_episode_keeps_finished_episodes(tmp_path, tiny_polic
 def _tiny_critic(directory: Path, policy) -> Path:
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
     critic = build_critic(CriticConfig(dim_model=16, n_layers=1, n_heads=2, dim_feedforward=32), 8, policy.token_shape, 8)

@@ -327,7 +327,8 @@ def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
     from qgf_core.rollouts.session import read_session
     from qgf_core.rollouts.sources import ChunkOutput
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
     from qgf_core.sim.scene import HOME_QPOS
 
     class HoldStill:  # a ChunkSource: hold the home pose (no policy needed to exercise the recorder)

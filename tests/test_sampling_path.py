@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qgf_core.guidance import GuidanceConfig
+from qgf_core.guidance.configuration_guidance import GuidanceConfig
 from qgf_core.serve import ServeConfig
 
 TASK = "put the water bottle into the box"
@@ -20,7 +20,11 @@ TASK = "put the water bottle into the box"
 def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(1)
     p = tiny_policy
@@ -35,7 +39,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
 @pytest.mark.parametrize("guidance", [GuidanceConfig(beta=0.5), GuidanceConfig(beta=1.0, best_of_n=3), GuidanceConfig(best_of_n=2, best_of_n_guided=False)],
                          ids=["qgf", "best-of-3-guided", "best-of-2-rerank"])
 def test_served_and_in_process_chunks_are_the_same_call(tiny_policy, critic_dir, tiny_observation, tmp_path, monkeypatch, guidance):
-    from qgf_core.critic import load_critic
+    from qgf_core.critic.artifact import load_critic
     from qgf_core.policy.frozen import FrozenPolicy
     from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.serve.client import RemoteChunkSource

@@ -32,7 +32,11 @@ TASK = "put the water bottle into the box"
 def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
-    from qgf_core.critic import CriticConfig, build_critic, save_critic
+    from qgf_core.critic.artifact import save_critic
+
+    from qgf_core.critic.configuration_critic import CriticConfig
+
+    from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
     p = tiny_policy
@@ -148,8 +152,8 @@ def test_stock_robot_client_gets_a_guided_50_action_chunk(tiny_policy, critic_di
 
     # The first action the robot executed is the first of the guided chunk for this observation and noise seed.
     batch = tiny_policy.batch_from_observations(tiny_observation, TASK)
-    from qgf_core.critic import load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     critic = load_critic(critic_dir, policy=tiny_policy.identity, token_form=tiny_policy.token_form)
     noise = tiny_policy.make_noise(1, torch.Generator().manual_seed(0))

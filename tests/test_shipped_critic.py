@@ -20,7 +20,7 @@ def test_shipped_critic_is_found_by_name_and_when_no_critic_was_trained(tmp_path
 def test_shipped_critic_belongs_to_the_shipped_policy_and_loads():
     import torch
 
-    from qgf_core.critic import load_critic
+    from qgf_core.critic.artifact import load_critic
     from qgf_core.policy.loading import fingerprint, shipped_policy_dir
 
     config = json.loads((shipped_critic_dir() / "config.json").read_text())

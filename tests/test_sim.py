@@ -10,14 +10,15 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from qgf_core.errors import QGFError  # noqa: E402
-from qgf_core.sim import GYM_ID, TASK, SimConfig  # noqa: E402
+from qgf_core.sim import GYM_ID
+from qgf_core.sim.configuration_sim import TASK, SimConfig  # noqa: E402
 
 SMALL = 32  # image size for tests that do not look at pixels
 
 
 @pytest.fixture(scope="module")
 def env():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=SMALL))
     yield env
@@ -53,7 +54,7 @@ def test_reset_is_deterministic_for_a_seed(env):
 
 
 def test_placement_follows_the_jitter_knobs():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     cfg = SimConfig(image_size=8, cameras=("body",), bottle_jitter_m=0.0, box_jitter_m=0.1)
     env = BottleToBoxEnv(cfg)
@@ -71,7 +72,7 @@ def test_placement_follows_the_jitter_knobs():
 
 
 def test_observation_shapes_and_cameras_differ():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=48))
     try:
@@ -112,7 +113,7 @@ def test_success_when_released_in_the_box(env, lying):
 
 
 def test_a_tall_bottle_standing_in_the_box_counts():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=8, cameras=("body",), bottle_height=0.2))  # taller than the walls x 2
     try:
@@ -169,7 +170,7 @@ def test_a_carried_bottle_is_never_knocked_over(env):
 
 
 def test_timeout_is_a_truncation_with_its_own_outcome():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=8, cameras=("body",), timeout_s=0.4))
     try:
@@ -185,7 +186,7 @@ def test_timeout_is_a_truncation_with_its_own_outcome():
 
 
 def test_expert_succeeds_on_a_few_seeds(env):
-    from qgf_core.sim import ScriptedExpert
+    from qgf_core.sim.expert import ScriptedExpert
     from qgf_core.sim.expert import run_expert_episode
 
     expert = ScriptedExpert(env)
@@ -195,7 +196,7 @@ def test_expert_succeeds_on_a_few_seeds(env):
 
 
 def test_expert_actions_are_in_the_action_space(env):
-    from qgf_core.sim import ScriptedExpert
+    from qgf_core.sim.expert import ScriptedExpert
 
     obs, _ = env.reset(seed=5)
     expert = ScriptedExpert(env)
@@ -211,7 +212,7 @@ def _yellow(image: np.ndarray) -> int:
 
 
 def test_distractor_appears_in_the_body_camera():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     counts = {}
     for distractor in (False, True):
@@ -230,7 +231,7 @@ def test_distractor_appears_in_the_body_camera():
 
 
 def test_lighting_and_table_texture_change_the_image():
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     images = {}
     for perturbations in ((), ("lighting",), ("table_texture",)):
@@ -255,7 +256,7 @@ def test_gymnasium_env_checker_passes():
 
     from gymnasium.utils.env_checker import check_env
 
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=16))
     try:
@@ -291,7 +292,7 @@ def _render_in_fresh_process(**env_vars) -> tuple[str, float]:
     import sys
 
     code = (
-        "from qgf_core.sim import BottleToBoxEnv, SimConfig; e = BottleToBoxEnv(SimConfig(image_size=16));"
+        "from qgf_core.sim.configuration_sim import SimConfig; from qgf_core.sim.env import BottleToBoxEnv; e = BottleToBoxEnv(SimConfig(image_size=16));"
         "o, _ = e.reset(seed=0); e.close(); import os, hashlib; b = o['pixels']['body'];"
         "print(os.environ['MUJOCO_GL'], b.std(), hashlib.sha256(b.tobytes() + o['agent_pos'].tobytes()).hexdigest())"
     )
@@ -306,7 +307,7 @@ def _render_in_fresh_process(**env_vars) -> tuple[str, float]:
 def test_backend_is_chosen_automatically_and_falls_back_to_osmesa():
     import hashlib
 
-    from qgf_core.sim import BottleToBoxEnv
+    from qgf_core.sim.env import BottleToBoxEnv
 
     backend, std, digest = _render_in_fresh_process()
     assert backend == "egl" and std > 0
@@ -328,7 +329,7 @@ def test_broken_rendering_is_one_clear_error():
     import sys
 
     code = (
-        "from qgf_core.errors import QGFError\nfrom qgf_core.sim import BottleToBoxEnv, SimConfig\n"
+        "from qgf_core.errors import QGFError\nfrom qgf_core.sim.configuration_sim import SimConfig\nfrom qgf_core.sim.env import BottleToBoxEnv\n"
         "try:\n    BottleToBoxEnv(SimConfig(image_size=8)).reset(seed=0)\nexcept QGFError as e:\n    print(e)"
     )
     env = dict(os.environ, MUJOCO_GL="egl", __EGL_VENDOR_LIBRARY_FILENAMES="/nonexistent/egl_vendor.json")

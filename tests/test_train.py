@@ -13,12 +13,12 @@ import torch
 from chunk_store_factory import POLICY, make_chunk_store
 from safetensors.torch import load_file
 
-from qgf_core.chunks.dataset import ChunkDataset
+from qgf_core.chunks.dataset import ChunkDataset, TransitionView
 from qgf_core.chunks.schema import TRAIN, VAL
-from qgf_core.critic import trainer
 from qgf_core.critic.artifact import load_critic
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-from qgf_core.critic.trainer import load_run_state, train_critic
+from qgf_core.critic_training import trainer
+from qgf_core.critic_training.trainer import load_run_state, train_critic
 from qgf_core.errors import QGFError
 
 torch.set_num_threads(1)
@@ -130,7 +130,7 @@ def test_deterministic_for_a_seed_on_cpu(store, tmp_path):
 def test_resume_after_interruption_continues_from_the_last_finished_epoch(store, tmp_path, monkeypatch):
     straight = _train(store, tmp_path, name="straight", epochs=3)
 
-    from qgf_core.critic import iql
+    from qgf_core.critic_training import iql
 
     real_step, calls = iql.iql_step, {"n": 0}
     steps_per_epoch = -(-len(ChunkDataset(store, TRAIN)) // 16)
@@ -202,7 +202,7 @@ def test_trains_on_a_store_made_by_align_and_extract(tmp_path):
 
     from qgf_core.chunks.align import align
     from qgf_core.chunks.extract import extract
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     policy = load_policy(stats_policy_dir(tmp_path / "policy"), device="cpu")
     raw = make_recording(tmp_path / "raw" / "session_x", [(60, "success"), (40, "failure"), (50, "timeout"), (60, "success")],
@@ -238,7 +238,7 @@ def test_zero_init_head_starts_every_q_at_exactly_zero(store):
 
 
 def test_monte_carlo_returns_follow_each_chain_back_from_its_end():
-    from qgf_core.critic.iql import monte_carlo_returns
+    from qgf_core.chunks.dataset import monte_carlo_returns
 
     # two episodes: frames 0 -> 50 -> 100 (success at the end) and 200 -> 250 (failure)
     frame = np.array([0, 50, 100, 200, 250])
@@ -276,7 +276,7 @@ def test_select_by_last_keeps_the_end_of_the_budget_whatever_the_validation_loss
 
 
 def test_cosine_schedule_sets_each_steps_learning_rate_from_the_budget(store, tmp_path, monkeypatch):
-    from qgf_core.critic import iql as iql_module
+    from qgf_core.critic_training import iql as iql_module
 
     seen, real_step = [], iql_module.mc_step
 
@@ -321,7 +321,7 @@ def test_latest_skips_unfinished_critics_and_an_early_kill_is_resumable(store, t
 
 
 def test_quality_figures_on_the_validation_episodes(store, tmp_path):
-    from qgf_core.critic.quality import critic_quality, write_quality
+    from qgf_core.critic_training.quality import critic_quality, write_quality
 
     _train(store, tmp_path, name="q", epochs=1)
     figures = critic_quality(tmp_path / "critics" / "q", store)
@@ -335,7 +335,7 @@ def test_quality_figures_on_the_validation_episodes(store, tmp_path):
 
 
 def test_auroc_matches_its_definition():
-    from qgf_core.critic.quality import auroc, matched_phase_auroc
+    from qgf_core.critic_training.quality import auroc, matched_phase_auroc
 
     scores = np.array([0.9, 0.8, 0.3, 0.1, 0.5, 0.5])
     positive = np.array([True, True, False, False, True, False])
@@ -348,7 +348,7 @@ def test_auroc_matches_its_definition():
 
 
 def test_same_observation_ranking_counts_only_mixed_groups():
-    from qgf_core.critic.quality import same_observation_ranking
+    from qgf_core.critic_training.quality import same_observation_ranking
 
     q = np.array([0.9, 0.2, 0.5, 0.7, 0.1, 0.3])
     success = np.array([True, False, False, True, True, True])
@@ -361,7 +361,7 @@ def test_same_observation_ranking_counts_only_mixed_groups():
 # --- the same-observation contrast loss ---------------------------------------------------------------
 
 def test_contrast_loss_ignores_the_state_value_and_matches_hand_computation():
-    from qgf_core.critic.iql import contrast_loss
+    from qgf_core.critic_training.iql import contrast_loss
 
     g_a, g_b = torch.tensor([1.0, 0.0, 0.5]), torch.tensor([0.0, 0.0, 1.0])
     offset = torch.tensor([3.0, -2.0, 0.7])  # any value of the state cancels in the difference
@@ -378,7 +378,7 @@ def repeated(tmp_path_factory):
 
 
 def test_same_observation_groups_are_the_repeated_first_chunks_and_pairs_differ_in_return(repeated):
-    view = trainer.TransitionView(ChunkDataset(repeated, TRAIN), 0.99)
+    view = TransitionView(ChunkDataset(repeated, TRAIN), 0.99)
     groups = view.same_observation_groups()
     d = view.dataset
     first_rows = sorted(i for i in range(len(d)) if d.frame[i] % 120 == 0)
@@ -388,7 +388,7 @@ def test_same_observation_groups_are_the_repeated_first_chunks_and_pairs_differ_
     assert torch.all(pairs["return_a"] != pairs["return_b"])
     states = {tuple(d.state[d.frame[i]].tolist()) for i in first_rows}  # each pair's one observation is a scene's first
     assert {tuple(s.tolist()) for s in pairs["state"]} <= states and len(states) == 3
-    plain = trainer.TransitionView(ChunkDataset(make_chunk_store(repeated.parent / "plain.h5", episodes=6), TRAIN), 0.99)
+    plain = TransitionView(ChunkDataset(make_chunk_store(repeated.parent / "plain.h5", episodes=6), TRAIN), 0.99)
     assert plain.same_observation_groups() == []
 
 

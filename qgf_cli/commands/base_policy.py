@@ -88,7 +88,7 @@ def command(
         )
     console.print(f"[green]saved[/green] {out} ({summary['parameters'] / 1e6:.2f} M parameters, {summary['train_seconds']:.0f} s, final loss {summary['final_loss']:.4f})")
     if ship:
-        from qgf_core.policy import shipped_policy_dir
+        from qgf_core.policy.loading import shipped_policy_dir
 
         target = shipped_policy_dir()
         if target.exists():

@@ -39,7 +39,7 @@ def command(
 
     from rich.console import Console
 
-    from qgf_core.critic.listing import list_critics, score_on, table_renderable, to_json, to_markdown
+    from qgf_core.critic_training.listing import list_critics, score_on, table_renderable, to_json, to_markdown
     from qgf_core.errors import QGFError
     from qgf_core.paths import critics_dir
 

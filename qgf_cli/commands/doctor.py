@@ -80,7 +80,7 @@ def command(
         row("offscreen rendering", False, f"simulator unavailable ({exc})")
 
     try:
-        from qgf_core.policy import shipped_policy_dir
+        from qgf_core.policy.loading import shipped_policy_dir
 
         path = shipped_policy_dir()
         row("shipped base policy", path.exists(), str(path) if path.exists() else "not installed with this copy of qgf")

@@ -60,7 +60,7 @@ def command(
 
     from qgf_core.errors import QGFError
     from qgf_core.paths import data_dir as data_root, raw_dir, resolve_critic
-    from qgf_core.probe import ProbeConfig
+    from qgf_core.probe.configuration_probe import ProbeConfig
 
     console = Console(stderr=True)
     session_dir = None

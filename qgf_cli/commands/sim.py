@@ -27,7 +27,7 @@ BoxJitterOpt = Annotated[Optional[float], typer.Option("--box-jitter", help="Box
 
 
 def _sim_config(image_size: int, distractor: bool, perturb: Optional[list[str]], bottle_jitter=None, box_jitter=None):
-    from qgf_core.sim import SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
 
     overrides = {}
     if bottle_jitter is not None:
@@ -55,7 +55,8 @@ def expert(
 
     from qgf_core.errors import QGFError
     from qgf_core.progress import progress
-    from qgf_core.sim import BottleToBoxEnv, ScriptedExpert
+    from qgf_core.sim.env import BottleToBoxEnv
+    from qgf_core.sim.expert import ScriptedExpert
     from qgf_core.sim.expert import run_expert_episode
 
     if episodes < 1:
@@ -108,7 +109,8 @@ def snapshot(
     from rich.console import Console
 
     from qgf_core.errors import QGFError
-    from qgf_core.sim import BottleToBoxEnv, ScriptedExpert
+    from qgf_core.sim.env import BottleToBoxEnv
+    from qgf_core.sim.expert import ScriptedExpert
 
     if out.exists() and not out.is_dir():
         raise QGFError(f"--out {out} is a file; name a directory for the PNGs.")

@@ -100,7 +100,7 @@ def command(
     if epochs is not None and steps is None:
         iql = replace(iql, steps=None)  # --epochs alone means an epoch budget, even on a step-budget preset
 
-    from qgf_core.critic.trainer import train_critic
+    from qgf_core.critic_training.trainer import train_critic
 
     result = train_critic(
         chunk_file,
@@ -123,7 +123,7 @@ def command(
         + f", {result.examples_per_s:.0f} training examples/s."
     )
     if quality:
-        from qgf_core.critic.quality import measure_and_save
+        from qgf_core.critic_training.quality import measure_and_save
 
         figures = measure_and_save(result.critic_dir, device=device, console=console)
         console.print(

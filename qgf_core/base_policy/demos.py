@@ -18,7 +18,7 @@ FPS = 15
 
 
 def _sim_config(cfg: DemoConfig):
-    from qgf_core.sim import SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
 
     overrides = {"image_size": cfg.image_size}
     if cfg.bottle_jitter_m is not None:
@@ -31,7 +31,8 @@ def _sim_config(cfg: DemoConfig):
 def run_expert_episode(args: tuple[dict, int]) -> dict:
     """One expert episode -> arrays (runs in a worker; builds its own env)."""
     cfg_dict, seed = args
-    from qgf_core.sim import BottleToBoxEnv, ScriptedExpert
+    from qgf_core.sim.env import BottleToBoxEnv
+    from qgf_core.sim.expert import ScriptedExpert
 
     cfg = DemoConfig(**cfg_dict)
     env = BottleToBoxEnv(_sim_config(cfg))
@@ -72,7 +73,7 @@ def record_demonstrations(out_dir: Path, cfg: DemoConfig, on_episode=None) -> di
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from qgf_core.errors import QGFError
-    from qgf_core.sim import TASK
+    from qgf_core.sim.configuration_sim import TASK
 
     out_dir = Path(out_dir)
     if out_dir.exists():

@@ -84,7 +84,7 @@ def train_base_policy(demos_dir: Path, out_dir: Path, model_cfg: ModelConfig, cf
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from qgf_core.policy import make_tiny_smolvla, save_policy
+    from qgf_core.policy.tiny import make_tiny_smolvla, save_policy
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)

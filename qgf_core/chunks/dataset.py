@@ -4,10 +4,14 @@ Everything is read through the store's one reader (`qgf_core.chunks.store.open_s
 arrays (indices, actions, rewards, states) once into memory; the visual tokens (float16 on disk,
 float32 out) on demand from one open store kept per process / DataLoader worker.
 A DataLoader batch is read with one HDF5 selection (`__getitems__`), not one read per item.
+
+`TransitionView` adds each chunk's Monte-Carlo return (`monte_carlo_returns`) and holds small token
+sets in memory: the view that critic training and its quality measures read.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,3 +149,117 @@ class ChunkDataset(torch.utils.data.Dataset):
         state = self.__dict__.copy()
         state["_file"], state["_pid"] = None, None  # workers open their own handle
         return state
+
+
+def monte_carlo_returns(frame, next_frame, reward, terminal, discount: float):
+    """Discounted return of each chunk's episode from that chunk on: G = r if terminal, else discount * G(next).
+
+    Arrays are per chunk (numpy); `next_frame` is the frame of the next chunk of the same episode (any
+    value where terminal). Chunks are resolved in decreasing frame order, since a next frame always
+    comes later in its episode. Returns float32 (C,).
+    """
+    frame, next_frame = np.asarray(frame), np.asarray(next_frame)
+    reward, terminal = np.asarray(reward, dtype=np.float64), np.asarray(terminal).astype(bool)
+    row_of_frame = {int(f): i for i, f in enumerate(frame)}
+    returns = np.full(len(frame), np.nan)
+    for i in np.argsort(-frame, kind="stable"):
+        if terminal[i]:
+            returns[i] = reward[i]
+        else:
+            j = row_of_frame.get(int(next_frame[i]))
+            if j is None or np.isnan(returns[j]):
+                raise ValueError(f"chunk at frame {int(frame[i])} points at frame {int(next_frame[i])}, which is not a later chunk of this split")
+            returns[i] = reward[i] + discount * returns[j]
+    return returns.astype(np.float32)
+
+
+class TransitionView:
+    """A split of the chunk store with each chunk's Monte-Carlo return added (key "return"), and the
+    visual tokens held in memory when they are small (the simulator's 32 x 64 tokens: ~8 KB a frame),
+    so training is not bound by HDF5 reads."""
+
+    MAX_PRELOAD_BYTES = 2 * 1024**3
+
+    def __init__(self, dataset, discount: float):
+        self.dataset, self.info = dataset, dataset.info
+        terminal = dataset.terminal.astype(bool)
+        self.returns = monte_carlo_returns(dataset.frame, dataset.next_frame, dataset.reward, terminal, discount)
+        frames = np.unique(np.concatenate([dataset.frame, dataset.next_frame]))
+        n_tok, dim = self.info.token_shape
+        self._tokens = None
+        if len(frames) * n_tok * dim * 4 <= self.MAX_PRELOAD_BYTES:
+            self._frame_row = np.full(int(frames.max()) + 1 if len(frames) else 0, -1, dtype=np.int64)
+            self._frame_row[frames] = np.arange(len(frames))
+            self._tokens = dataset._read_tokens(frames) if len(frames) else torch.zeros(0, n_tok, dim)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def observation_keys(self) -> list[bytes]:
+        """Per chunk, a digest of its observation (state and visual tokens): chunks drawn from one and the same
+        observation, as the first chunks of a repeated scene are, share a key. Cached."""
+        if getattr(self, "_keys", None) is None:
+            d = self.dataset
+            order = np.unique(d.frame)
+            digest: dict[int, bytes] = {}
+            for start in range(0, len(order), 1024):
+                block = order[start:start + 1024]
+                tokens = self._tokens[self._frame_row[block]] if self._tokens is not None else d._read_tokens(block)
+                for f, z in zip(block, tokens.numpy()):
+                    digest[int(f)] = hashlib.blake2b(d.state[f].tobytes() + z.tobytes(), digest_size=16).digest()
+            self._keys = [digest[int(f)] for f in d.frame]
+        return self._keys
+
+    def same_observation_groups(self) -> list:
+        """Rows of chunks drawn from one observation (`observation_keys`) whose returns differ: the only rows
+        whose contrast says how Q should depend on the chunk with the state held fixed. Cached."""
+        if getattr(self, "_groups", None) is None:
+            rows_of: dict[bytes, list[int]] = {}
+            for i, key in enumerate(self.observation_keys()):
+                rows_of.setdefault(key, []).append(i)
+            groups = [np.asarray(rows, dtype=np.int64) for rows in rows_of.values() if len(rows) > 1]
+            self._groups = [rows for rows in groups if np.ptp(self.returns[rows]) > 0]
+        return self._groups
+
+    def contrast_batch(self, rng, n: int) -> dict:
+        """`n` pairs (a, b) of chunks from one observation with different returns (see same_observation_groups)."""
+        groups = self.same_observation_groups()
+        a, b = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        for j, g in enumerate(rng.integers(len(groups), size=n)):
+            rows = groups[g]
+            a[j] = rows[rng.integers(len(rows))]
+            other = rows[self.returns[rows] != self.returns[a[j]]]
+            b[j] = other[rng.integers(len(other))]
+        first, second = self.__getitems__(a.tolist()), self.__getitems__(b.tolist())
+        return {"state": first["state"], "tokens": first["tokens"], "actions_a": first["actions"], "actions_b": second["actions"],
+                "return_a": first["return"], "return_b": second["return"]}
+
+    def __getitems__(self, indices):
+        idx = np.asarray(indices, dtype=np.int64)
+        if self._tokens is None:
+            batch = self.dataset.__getitems__(indices)
+        else:
+            d = self.dataset
+            frames, next_frames = d.frame[idx], d.next_frame[idx]
+            t = torch
+            batch = {
+                "state": t.from_numpy(d.state[frames]),
+                "tokens": self._tokens[self._frame_row[frames]],
+                "actions": t.from_numpy(d.actions[idx]),
+                "reward": t.from_numpy(d.reward[idx]),
+                "terminal": t.from_numpy(d.terminal[idx]),
+                "next_state": t.from_numpy(d.state[next_frames]),
+                "next_tokens": self._tokens[self._frame_row[next_frames]],
+            }
+        batch["return"] = torch.from_numpy(self.returns[idx])
+        return batch
+
+    def __getitem__(self, index: int):
+        return {k: v[0] for k, v in self.__getitems__([int(index)]).items()}
+
+    @staticmethod
+    def collate(data):
+        return ChunkDataset.collate(data)
+
+    def close(self) -> None:
+        self.dataset.close()

@@ -1,41 +1,13 @@
-"""The chunk critic Q(s, z, a), its IQL training, and the deployed artifact.
+"""The deployable chunk critic Q(s, z, a): its configuration, model and the artifact on disk.
 
-Importing this package is cheap; torch is imported when a model, loss or loader is first used:
+Import the module that defines what you use (this package re-exports nothing, so the layer contract in
+pyproject.toml sees every import):
 
-    from qgf_core.critic import load_critic
+    from qgf_core.critic.artifact import load_critic
     critic = load_critic("data/critics/c1", policy=identity, token_form="connector-unscaled")
     q = critic(state, tokens, actions)          # (B,) for one member, (B, K) for an ensemble
+
+`configuration_critic` is plain Python; `modeling_critic` imports torch; `artifact` imports torch and
+safetensors inside the functions that read or write weights. Training the critic lives one layer up,
+in `qgf_core.critic_training`, because it reads the chunk store.
 """
-
-from __future__ import annotations
-
-import importlib
-
-from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-
-_LAZY = {
-    "ChunkCritic": "modeling_critic",
-    "ValueModel": "modeling_critic",
-    "CriticEnsemble": "modeling_critic",
-    "build_critic": "modeling_critic",
-    "build_value": "modeling_critic",
-    "expectile_loss": "iql",
-    "td_target": "iql",
-    "soft_update": "iql",
-    "iql_step": "iql",
-    "IQLMember": "iql",
-    "train_critic": "trainer",
-    "TrainResult": "trainer",
-    "save_critic": "artifact",
-    "load_critic": "artifact",
-    "read_critic_config": "artifact",
-    "critic_identity": "artifact",
-}
-
-__all__ = ["CriticConfig", "IQLConfig", *_LAZY]
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f"qgf_core.critic.{_LAZY[name]}"), name)
-    raise AttributeError(f"module 'qgf_core.critic' has no attribute {name!r}")

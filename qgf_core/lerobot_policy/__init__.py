@@ -9,7 +9,7 @@ and lerobot's processor files. lerobot resolves the type through its conventions
     processor_qgf                 make_qgf_pre_post_processors (configuration_X -> processor_X)
     export.write_policy_folder    what `qgf export` calls
 
-The sampling is `qgf_core.policy.FrozenPolicy.predict_chunk` with `qgf_core.critic.load_critic`'s critic,
+The sampling is `qgf_core.policy.frozen.FrozenPolicy.predict_chunk` with `qgf_core.critic.artifact.load_critic`'s critic,
 the same guided sampler `qgf serve` and `qgf record` run. Importing this package is cheap; its modules
 import lerobot and torch. The installed distribution `lerobot_policy_qgf` (plugins/) imports
 `configuration_qgf`, so lerobot's scripts know the type without the user importing anything.

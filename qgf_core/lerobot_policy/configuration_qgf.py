@@ -5,7 +5,7 @@ config.json of a folder written by `qgf export`:
     "type": "qgf"
     "smolvla": the frozen SmolVLA checkpoint directory (relative to the folder, or absolute) or a hub id
     "critic": the critic directory from `qgf train` (relative to the folder, or absolute); null: unguided
-    "guidance": qgf_core.guidance.GuidanceConfig (beta, clip_norm, last_k_steps, ensemble_aggregation,
+    "guidance": qgf_core.guidance.configuration_guidance.GuidanceConfig (beta, clip_norm, last_k_steps, ensemble_aggregation,
                 ensemble_std_k, gate, gate_alpha, gate_m_min, best_of_n, best_of_n_guided, ...)
     "noise_seed": null (torch's global RNG, as stock SmolVLA) or a seed the noise generator is reset to
                   at every `reset()` (each lerobot episode), like `qgf record` reseeding per episode

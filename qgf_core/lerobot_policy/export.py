@@ -28,7 +28,7 @@ def _policy_spec(policy: str | None, critic_dir: Path | None) -> str | None:
     """--policy, else the policy recorded in the critic (when on this machine), else None (the shipped policy)."""
     if policy is not None or critic_dir is None:
         return policy
-    from qgf_core.critic import read_critic_config
+    from qgf_core.critic.artifact import read_critic_config
 
     ident = read_critic_config(critic_dir).get("policy") or {}
     path = ident.get("path")
@@ -59,11 +59,11 @@ def write_policy_folder(
     copy: copy the SmolVLA and critic into the folder and name them relatively (a self-contained folder);
         otherwise the folder names them by absolute path (hub ids as given).
     """
-    from qgf_core.critic import critic_identity, load_critic
+    from qgf_core.critic.artifact import critic_identity, load_critic
     from qgf_core.device import resolve_device
     from qgf_core.lerobot_policy.configuration_qgf import QGFConfig
     from qgf_core.lerobot_policy.processor_qgf import make_qgf_pre_post_processors
-    from qgf_core.policy import load_policy, shipped_policy_dir
+    from qgf_core.policy.loading import load_policy, shipped_policy_dir
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

@@ -1,8 +1,8 @@
 """`QGFPolicy`: lerobot's `PreTrainedPolicy` interface over qgf's guided sampler (policy type "qgf").
 
 Loading (`from_pretrained(folder)`, what `--policy.path=folder` does): the SmolVLA named in config.json
-through `qgf_core.policy.load_policy` (which resolves the checkpoint's relative VLM name), the critic
-through `qgf_core.critic.load_critic(path, policy=frozen.identity)` (refused when it belongs to other
+through `qgf_core.policy.loading.load_policy` (which resolves the checkpoint's relative VLM name), the critic
+through `qgf_core.critic.artifact.load_critic(path, policy=frozen.identity)` (refused when it belongs to other
 weights). Sampling (`predict_action_chunk`): the SmolVLA's own preprocessor (tokenizer, normalizer),
 `FrozenPolicy.predict_chunk(batch, noise=..., guidance=..., critic=...)`, the SmolVLA's own
 postprocessor: the call `qgf serve` and `qgf record` make. `select_action` keeps a queue of
@@ -39,8 +39,8 @@ class QGFPolicy(PreTrainedPolicy):
 
     def __init__(self, config: QGFConfig, **_ignored):  # make_policy may pass dataset_stats / dataset_meta
         super().__init__(config)
-        from qgf_core.critic import load_critic
-        from qgf_core.policy import load_policy
+        from qgf_core.critic.artifact import load_critic
+        from qgf_core.policy.loading import load_policy
 
         if not config.smolvla:
             raise QGFError("The qgf policy config names no frozen SmolVLA (field `smolvla`); write the folder with `qgf export`.")

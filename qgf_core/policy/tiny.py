@@ -5,7 +5,7 @@ and the tokenizer step reads `AutoTokenizer` from the same name. Any local direc
 works, so the project ships one (`qgf_core/assets/tiny_vlm/`: tokenizer + processor + the default
 tiny config) and every checkpoint this module saves carries its own copy in `<checkpoint>/tiny_vlm/`
 (a few KB) with its own sizes. The saved `config.json` and `policy_preprocessor.json` name that
-directory relatively (`"tiny_vlm"`); `qgf_core.policy.load_policy` resolves it to
+directory relatively (`"tiny_vlm"`); `qgf_core.policy.loading.load_policy` resolves it to
 `<checkpoint>/tiny_vlm` (falling back to the packaged copy), so no machine path is ever written.
 
 Sizes: visual tokens per camera = (image_size / patch_size)^2 / scale_factor^2, so the defaults

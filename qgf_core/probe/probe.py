@@ -169,17 +169,18 @@ class Prober:
 
     def __init__(self, config: ProbeConfig, setup: Setup, policy=None, critic=None):
         from qgf_core.device import resolve_device
-        from qgf_core.sim import BottleToBoxEnv, SimConfig
+        from qgf_core.sim.configuration_sim import SimConfig
+        from qgf_core.sim.env import BottleToBoxEnv
 
         self.config, self.setup = config, setup
         device = resolve_device(config.device)
         if policy is None:
-            from qgf_core.policy import load_policy
+            from qgf_core.policy.loading import load_policy
 
             policy = load_policy(config.policy, device=device)
         self.policy = policy
         if critic is None and config.critic is not None:
-            from qgf_core.critic import load_critic
+            from qgf_core.critic.artifact import load_critic
 
             critic = load_critic(config.critic, policy=policy.identity, token_form=policy.token_form, device=device)
         self.critic = critic
@@ -486,7 +487,7 @@ def identities(config: ProbeConfig) -> tuple[dict, dict | None]:
         policy_id = None  # a hub id: known once loaded
     critic_id = None
     if config.critic is not None:
-        from qgf_core.critic import critic_identity
+        from qgf_core.critic.artifact import critic_identity
 
         critic_id = critic_identity(config.critic)
     return policy_id, critic_id

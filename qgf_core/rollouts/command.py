@@ -140,7 +140,7 @@ def _chunk_source(request: RecordRequest, seed: int):
         # What the server runs (policy, critic, guidance) is what this session records.
         return source, source.policy_identity, source.critic_identity, source.guidance, list(source.camera_keys) or None
 
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     device = resolve_device(request.device)
     policy = load_policy(request.policy, device=device)
@@ -155,8 +155,8 @@ def _load_critic(request: RecordRequest, policy, device: str):
     """(critic or None, GuidanceConfig or None, critic identity or None) for an in-process source."""
     if request.critic_dir is None:
         return None, None, None
-    from qgf_core.critic import critic_identity, load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import critic_identity, load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     critic = load_critic(request.critic_dir, policy=policy.identity, token_form=policy.token_form, device=device)
     return critic, request.guidance or GuidanceConfig(), critic_identity(request.critic_dir)
@@ -178,10 +178,11 @@ class SimEpisodeFactory:
 
     def __call__(self):
         from qgf_core.device import resolve_device
-        from qgf_core.guidance import GuidanceConfig
-        from qgf_core.policy import load_policy
+        from qgf_core.guidance.configuration_guidance import GuidanceConfig
+        from qgf_core.policy.loading import load_policy
         from qgf_core.rollouts.sources import LocalPolicySource
-        from qgf_core.sim import BottleToBoxEnv, SimConfig
+        from qgf_core.sim.configuration_sim import SimConfig
+        from qgf_core.sim.env import BottleToBoxEnv
 
         device = resolve_device(self.device)
         policy = load_policy(self.policy, device=device)
@@ -213,7 +214,9 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
                                      stop=request.operator_stop)
         return embodiment, features, robot.name
 
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=request.image_size, distractor=request.distractor, timeout_s=request.timeout_s))
     size = (request.image_size, request.image_size)

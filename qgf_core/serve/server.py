@@ -200,7 +200,7 @@ class QGFPolicyServer(PolicyServer):
 
     def served(self) -> dict:
         """What this server serves, sent to clients as `qgf-served` metadata on Ready (stock clients ignore it)."""
-        from qgf_core.critic import critic_identity
+        from qgf_core.critic.artifact import critic_identity
 
         return {
             "policy": self.frozen.identity,
@@ -229,7 +229,7 @@ class QGFPolicyServer(PolicyServer):
             if path.exists() and served.exists() and path.resolve() == served.resolve():
                 return None
             if (path / "model.safetensors").is_file():
-                from qgf_core.policy import policy_identity
+                from qgf_core.policy.loading import policy_identity
 
                 if policy_identity(path)["fingerprint"] == ident.get("fingerprint"):
                     return None
@@ -394,7 +394,7 @@ def _policy_spec(config: ServeConfig, critic_dir: Path | None) -> str | None:
     """--policy, else the policy recorded in the critic, else None (the shipped policy)."""
     if config.policy is not None or critic_dir is None:
         return config.policy
-    from qgf_core.critic import read_critic_config
+    from qgf_core.critic.artifact import read_critic_config
 
     ident = read_critic_config(critic_dir).get("policy") or {}
     path = ident.get("path")
@@ -421,12 +421,12 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
     warning = check_bind_address(config.host, config.allow_remote)
     critic_dir = resolve_critic(config.critic, config.data_dir) if config.critic is not None else None
     if frozen is None:
-        from qgf_core.policy import load_policy
+        from qgf_core.policy.loading import load_policy
 
         frozen = load_policy(_policy_spec(config, critic_dir), device=config.device)
     critic = None
     if critic_dir is not None:
-        from qgf_core.critic import load_critic
+        from qgf_core.critic.artifact import load_critic
 
         critic = load_critic(critic_dir, policy=frozen.identity, token_form=frozen.token_form, device=frozen.device)
     log_path = config.log_path or default_log_path(config.data_dir, critic_dir)

@@ -15,7 +15,9 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from qgf_core.sim import GYM_ID, TASK, SimConfig
+from qgf_core.sim import GYM_ID
+
+from qgf_core.sim.configuration_sim import TASK, SimConfig
 
 
 @EnvConfig.register_subclass("qgf_bottle_box")

@@ -53,7 +53,8 @@ class SimRobot(Robot):
         pass
 
     def connect(self, calibrate: bool = True) -> None:
-        from qgf_core.sim import BottleToBoxEnv, SimConfig
+        from qgf_core.sim.configuration_sim import SimConfig
+        from qgf_core.sim.env import BottleToBoxEnv
 
         if self._env is not None:
             raise RuntimeError(f"{self} is already connected")

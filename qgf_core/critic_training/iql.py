@@ -138,30 +138,6 @@ def td_errors(q: nn.Module, v: nn.Module, batch: dict[str, Tensor], discount: fl
 # ---------------------------------------------------------------------------------------------------
 
 
-def monte_carlo_returns(frame, next_frame, reward, terminal, discount: float):
-    """Discounted return of each chunk's episode from that chunk on: G = r if terminal, else discount * G(next).
-
-    Arrays are per chunk (numpy); `next_frame` is the frame of the next chunk of the same episode (any
-    value where terminal). Chunks are resolved in decreasing frame order, since a next frame always
-    comes later in its episode. Returns float32 (C,).
-    """
-    import numpy as np
-
-    frame, next_frame = np.asarray(frame), np.asarray(next_frame)
-    reward, terminal = np.asarray(reward, dtype=np.float64), np.asarray(terminal).astype(bool)
-    row_of_frame = {int(f): i for i, f in enumerate(frame)}
-    returns = np.full(len(frame), np.nan)
-    for i in np.argsort(-frame, kind="stable"):
-        if terminal[i]:
-            returns[i] = reward[i]
-        else:
-            j = row_of_frame.get(int(next_frame[i]))
-            if j is None or np.isnan(returns[j]):
-                raise ValueError(f"chunk at frame {int(frame[i])} points at frame {int(next_frame[i])}, which is not a later chunk of this split")
-            returns[i] = reward[i] + discount * returns[j]
-    return returns.astype(np.float32)
-
-
 def contrast_loss(q_a: Tensor, q_b: Tensor, return_a: Tensor, return_b: Tensor) -> Tensor:
     """E[((Q(s, z, a) - Q(s, z, b)) - (G_a - G_b))^2] over pairs of chunks a, b drawn from one observation.
 

@@ -117,7 +117,7 @@ def score_on(entries: list[CriticEntry], chunk_file: str | os.PathLike, *, devic
 
     from qgf_core.chunks.store import open_store
     from qgf_core.critic.artifact import check_compatible
-    from qgf_core.critic.quality import critic_quality
+    from qgf_core.critic_training.quality import critic_quality
     from qgf_core.errors import IncompatibleCritic, QGFError
 
     with open_store(chunk_file) as store:

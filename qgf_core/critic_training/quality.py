@@ -103,7 +103,7 @@ def action_spread(critic, chunk_file: Path, frames: np.ndarray, policy, n_chunks
 
     from qgf_core.chunks.store import open_store
 
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     generator = torch.Generator().manual_seed(seed)
     eps = policy._normalizer.eps
@@ -141,11 +141,10 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
 
     policy: a FrozenPolicy for the action-spread figure (None: that figure is left out).
     """
-    from qgf_core.chunks.dataset import ChunkDataset
+    from qgf_core.chunks.dataset import ChunkDataset, TransitionView
     from qgf_core.chunks.schema import VAL
     from qgf_core.chunks.store import open_store
     from qgf_core.critic.artifact import load_critic, read_critic_config
-    from qgf_core.critic.trainer import TransitionView
 
     critic_dir = Path(critic_dir)
     config = read_critic_config(critic_dir)
@@ -244,7 +243,7 @@ def measure_and_save(critic_dir: str | os.PathLike, *, device: str = "cpu", cons
     if policy is None:
         ident = read_critic_config(critic_dir).get("policy") or {}
         try:
-            from qgf_core.policy import load_policy
+            from qgf_core.policy.loading import load_policy
 
             policy = load_policy(ident.get("path") or ident.get("name"), device=device)
             if policy.identity.get("fingerprint") != ident.get("fingerprint"):

@@ -103,7 +103,7 @@ def _to(batch: dict, device) -> dict:
 def _build_members(critic_config: CriticConfig, iql: IQLConfig, info, accelerator):
     import torch
 
-    from qgf_core.critic.iql import IQLMember
+    from qgf_core.critic_training.iql import IQLMember
     from qgf_core.critic.modeling_critic import build_critic, build_value
 
     members = []
@@ -183,7 +183,7 @@ def validation_td_loss(member, loader, discount: float, accelerator) -> float:
     """Mean over all validation chunks (all processes) of (Q(s,z,a) - r - discount (1-d) V(s',z'))^2."""
     import torch
 
-    from qgf_core.critic.iql import td_errors
+    from qgf_core.critic_training.iql import td_errors
 
     q, v = member.online_q(), member.online_v()
     q_mode, v_mode = q.training, v.training
@@ -220,116 +220,6 @@ def validation_return_loss(member, loader, accelerator) -> float:
     q.train(mode)
     total = accelerator.reduce(total, reduction="sum")
     return float(total[0] / total[1])
-
-
-class TransitionView:
-    """A split of the chunk store with each chunk's Monte-Carlo return added (key "return"), and the
-    visual tokens held in memory when they are small (the simulator's 32 x 64 tokens: ~8 KB a frame),
-    so training is not bound by HDF5 reads."""
-
-    MAX_PRELOAD_BYTES = 2 * 1024**3
-
-    def __init__(self, dataset, discount: float):
-        import numpy as np
-        import torch
-
-        from qgf_core.critic.iql import monte_carlo_returns
-
-        self.dataset, self.info = dataset, dataset.info
-        terminal = dataset.terminal.astype(bool)
-        self.returns = monte_carlo_returns(dataset.frame, dataset.next_frame, dataset.reward, terminal, discount)
-        frames = np.unique(np.concatenate([dataset.frame, dataset.next_frame]))
-        n_tok, dim = self.info.token_shape
-        self._tokens = None
-        if len(frames) * n_tok * dim * 4 <= self.MAX_PRELOAD_BYTES:
-            self._frame_row = np.full(int(frames.max()) + 1 if len(frames) else 0, -1, dtype=np.int64)
-            self._frame_row[frames] = np.arange(len(frames))
-            self._tokens = dataset._read_tokens(frames) if len(frames) else torch.zeros(0, n_tok, dim)
-        self._torch = torch
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def observation_keys(self) -> list[bytes]:
-        """Per chunk, a digest of its observation (state and visual tokens): chunks drawn from one and the same
-        observation, as the first chunks of a repeated scene are, share a key. Cached."""
-        import hashlib
-
-        import numpy as np
-
-        if getattr(self, "_keys", None) is None:
-            d = self.dataset
-            order = np.unique(d.frame)
-            digest: dict[int, bytes] = {}
-            for start in range(0, len(order), 1024):
-                block = order[start:start + 1024]
-                tokens = self._tokens[self._frame_row[block]] if self._tokens is not None else d._read_tokens(block)
-                for f, z in zip(block, tokens.numpy()):
-                    digest[int(f)] = hashlib.blake2b(d.state[f].tobytes() + z.tobytes(), digest_size=16).digest()
-            self._keys = [digest[int(f)] for f in d.frame]
-        return self._keys
-
-    def same_observation_groups(self) -> list:
-        """Rows of chunks drawn from one observation (`observation_keys`) whose returns differ: the only rows
-        whose contrast says how Q should depend on the chunk with the state held fixed. Cached."""
-        import numpy as np
-
-        if getattr(self, "_groups", None) is None:
-            rows_of: dict[bytes, list[int]] = {}
-            for i, key in enumerate(self.observation_keys()):
-                rows_of.setdefault(key, []).append(i)
-            groups = [np.asarray(rows, dtype=np.int64) for rows in rows_of.values() if len(rows) > 1]
-            self._groups = [rows for rows in groups if np.ptp(self.returns[rows]) > 0]
-        return self._groups
-
-    def contrast_batch(self, rng, n: int) -> dict:
-        """`n` pairs (a, b) of chunks from one observation with different returns (see same_observation_groups)."""
-        import numpy as np
-
-        groups = self.same_observation_groups()
-        a, b = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-        for j, g in enumerate(rng.integers(len(groups), size=n)):
-            rows = groups[g]
-            a[j] = rows[rng.integers(len(rows))]
-            other = rows[self.returns[rows] != self.returns[a[j]]]
-            b[j] = other[rng.integers(len(other))]
-        first, second = self.__getitems__(a.tolist()), self.__getitems__(b.tolist())
-        return {"state": first["state"], "tokens": first["tokens"], "actions_a": first["actions"], "actions_b": second["actions"],
-                "return_a": first["return"], "return_b": second["return"]}
-
-    def __getitems__(self, indices):
-        import numpy as np
-
-        idx = np.asarray(indices, dtype=np.int64)
-        if self._tokens is None:
-            batch = self.dataset.__getitems__(indices)
-        else:
-            d = self.dataset
-            frames, next_frames = d.frame[idx], d.next_frame[idx]
-            t = self._torch
-            batch = {
-                "state": t.from_numpy(d.state[frames]),
-                "tokens": self._tokens[self._frame_row[frames]],
-                "actions": t.from_numpy(d.actions[idx]),
-                "reward": t.from_numpy(d.reward[idx]),
-                "terminal": t.from_numpy(d.terminal[idx]),
-                "next_state": t.from_numpy(d.state[next_frames]),
-                "next_tokens": self._tokens[self._frame_row[next_frames]],
-            }
-        batch["return"] = self._torch.from_numpy(self.returns[idx])
-        return batch
-
-    def __getitem__(self, index: int):
-        return {k: v[0] for k, v in self.__getitems__([int(index)]).items()}
-
-    @staticmethod
-    def collate(data):
-        from qgf_core.chunks.dataset import ChunkDataset
-
-        return ChunkDataset.collate(data)
-
-    def close(self) -> None:
-        self.dataset.close()
 
 
 def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> None:
@@ -392,10 +282,10 @@ def train_critic(
     in optimizer steps, otherwise `iql.epochs` passes."""
     import torch
 
-    from qgf_core.chunks.dataset import ChunkDataset
+    from qgf_core.chunks.dataset import ChunkDataset, TransitionView
     from qgf_core.chunks.schema import TRAIN, VAL
-    from qgf_core.critic.iql import iql_step
     from qgf_core.critic.modeling_critic import CriticEnsemble
+    from qgf_core.critic_training.iql import iql_step
     from qgf_core.progress import progress
 
     chunk_file, critic_dir, run_dir = Path(chunk_file), Path(critic_dir), Path(run_dir)
@@ -458,7 +348,7 @@ def train_critic(
     for m in members:
         m.q.train(), m.v.train()
 
-    from qgf_core.critic.iql import mc_step, scheduled_lr
+    from qgf_core.critic_training.iql import mc_step, scheduled_lr
 
     step_fn = mc_step if iql.target == "mc" else iql_step
     contrast = iql.contrast_weight > 0
