@@ -89,7 +89,8 @@ def store_first_chunks(store: Path, raw: list[Path], policy, env) -> dict:
         names = [n.decode() if isinstance(n, bytes) else n for n in f["episodes/dataset"][:]]
         indices = f["episodes/episode_index"][:]
         outcomes = [o.decode() if isinstance(o, bytes) else o for o in f["episodes/outcome"][:]]
-    from qgf_core.rollouts.session import SESSION_FILE, read_session
+    from qgf_core.rollouts.layout import SESSION_FILE
+    from qgf_core.rollouts.session import read_session
 
     seeds: dict[str, dict[int, int]] = {}
     for name in sorted(set(names)):

@@ -21,14 +21,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"  # installed by the `test` extra into .venv/bin
 
-# Module cycles still present: each pair names two modules that import each other (directly or through
-# others). The test fails on any cycle not listed here; delete a line when its cycle is gone.
-KNOWN_CYCLES: set[frozenset[str]] = {
-    frozenset({"qgf_core.rollouts.labels", "qgf_core.rollouts.recovery", "qgf_core.rollouts.session"}),
-    frozenset({"qgf_core.rollouts.recorder", "qgf_core.rollouts.parallel"}),
-    frozenset({"qgf_core.sim.env", "qgf_core.sim.rendering"}),
-}
-
 
 def _lint(cwd: Path) -> tuple[int, set[str], str]:
     if not LINT_IMPORTS.exists():
@@ -171,9 +163,7 @@ def test_the_import_graph_has_no_cycle_and_no_import_up_the_layers():
     graph = import_graph(ROOT)
     assert len(graph) > 60 and sum(map(len, graph.values())) > 150, "the walk found too little to be the package"
     assert layer_violations(graph, layers(ROOT / "pyproject.toml")) == []
-    found = {frozenset(c) for c in cycles(graph)}
-    assert found - KNOWN_CYCLES == set(), f"import cycles (modules that import each other): {[sorted(c) for c in found - KNOWN_CYCLES]}"
-    assert KNOWN_CYCLES - found == set(), f"these cycles are gone; remove them from KNOWN_CYCLES: {[sorted(c) for c in KNOWN_CYCLES - found]}"
+    assert cycles(graph) == [], "modules that import each other (directly or around a circle)"
 
 
 def test_the_graph_sees_imports_inside_functions():

@@ -230,7 +230,7 @@ def _tiny_critic(directory: Path, policy) -> Path:
 
 def test_guided_recording_stores_diagnostics(tmp_path, tiny_policy_dir, tiny_policy):
     from qgf_core.rollouts.dataset import open_dataset
-    from qgf_core.rollouts.recorder import GUIDANCE_LOG
+    from qgf_core.rollouts.layout import GUIDANCE_FILE
     from qgf_core.rollouts.session import read_session
 
     data = tmp_path / "data"
@@ -245,7 +245,7 @@ def test_guided_recording_stores_diagnostics(tmp_path, tiny_policy_dir, tiny_pol
     produced = [f for f in frames if float(f["chunk.produced"]) == 1.0]
     assert len(produced) == 2
     assert all(np.isfinite(float(f["chunk.q_guided"])) and np.isfinite(float(f["chunk.q_unguided"])) for f in produced)
-    log = json.loads((root / GUIDANCE_LOG).read_text())
+    log = json.loads((root / GUIDANCE_FILE).read_text())
     assert [c["frame_index"] for c in log["episodes"]["0"]] == [0, REPLAN]
 
     # Unguided re-ranking gets its own default condition, so `qgf report` never pools it with QGF's episodes.

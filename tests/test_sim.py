@@ -280,7 +280,7 @@ def test_gym_registration():
 
 
 def test_check_rendering_reports_the_backend():
-    from qgf_core.sim.rendering import check_rendering
+    from qgf_core.sim.doctor import check_rendering
 
     result = check_rendering(size=16)
     assert result["ok"], result

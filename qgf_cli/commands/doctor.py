@@ -72,7 +72,7 @@ def command(
         row("torch device", False, f"{type(exc).__name__}: {exc}")
 
     try:
-        from qgf_core.sim.rendering import check_rendering
+        from qgf_core.sim.doctor import check_rendering
 
         result = check_rendering()
         row("offscreen rendering", bool(result["ok"]), f"{result['backend']}: {result['detail']}")

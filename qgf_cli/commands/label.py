@@ -19,7 +19,8 @@ def _episode_rows(dataset: Path) -> list[dict]:
     from qgf_core.errors import QGFError
     from qgf_core.rollouts.dataset import read_info
     from qgf_core.rollouts.labels import read_labels
-    from qgf_core.rollouts.recovery import INFO_BACKUP, scan_recording
+    from qgf_core.rollouts.layout import INFO_BACKUP
+    from qgf_core.rollouts.recovery import scan_recording
     from qgf_core.rollouts.session import read_session
 
     if not (Path(dataset) / INFO_BACKUP).exists():

@@ -51,7 +51,9 @@ def _scene_seeds(root: Path) -> dict[int, int]:
     """episode -> scene seed, for sessions recorded with --scene-repeats > 1 (else empty)."""
     import json
 
-    path = Path(root) / "qgf_session.json"
+    from qgf_core.rollouts.layout import session_path
+
+    path = session_path(root)
     try:
         session = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -354,7 +356,8 @@ def align(
     from qgf_core.policy.loading import resolve_policy
     from qgf_core.progress import progress
     from qgf_core.rollouts.labels import read_labels
-    from qgf_core.rollouts.session import read_session, session_path
+    from qgf_core.rollouts.layout import session_path
+    from qgf_core.rollouts.session import read_session
 
     t0 = time.perf_counter()
     datasets = find_datasets(datasets)

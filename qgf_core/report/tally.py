@@ -30,7 +30,8 @@ from qgf_core.errors import QGFError
 from qgf_core.paths import raw_dir
 from qgf_core.report.stats import ONE_SIDED_ALTERNATIVE, PAIRED_ALTERNATIVE, fisher_comparison, mcnemar_comparison, wilson_interval
 from qgf_core.rollouts.labels import read_labels
-from qgf_core.rollouts.session import SESSION_FILE, read_session
+from qgf_core.rollouts.layout import SESSION_FILE
+from qgf_core.rollouts.session import read_session
 
 
 @dataclass(frozen=True)

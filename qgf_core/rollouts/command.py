@@ -5,12 +5,14 @@ of `recorder.py` (or its worker pool, `parallel.py`) behind a progress bar.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
+from qgf_core.rollouts.parallel import record_parallel
 from qgf_core.rollouts.recorder import RecordConfig, SessionProgress, SimEmbodiment, episode_seed, record_session
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
@@ -261,11 +263,12 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         raise QGFError(f"--noise-scale must be a positive number (got {request.noise_scale}).")
     source, policy_id, critic_id, guidance, policy_cameras = _chunk_source(request, seed)
     embodiment, features, robot_type = _embodiment(request, request.video)
-    factory = None
+    run_episodes = None  # the serial loop of recorder.record_session, or the worker pool of parallel.py
     if parallel:
         factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
                                     seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
                                     distractor=request.distractor, timeout_s=request.timeout_s)
+        run_episodes = functools.partial(record_parallel, factory=factory)
     beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
     condition = request.condition or _default_condition(critic_id, guidance, beta)
@@ -302,7 +305,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                 bar.update(task, info=f"{figures.successes} successes, {rate:.0f} steps/s (episode frame {frames})")
 
             return record_session(embodiment, source, writer, session, config, on_episode=on_episode,
-                                  on_frame=None if parallel else on_frame, episode_factory=factory)
+                                  on_frame=None if parallel else on_frame, run_episodes=run_episodes)
     finally:
         for part in (embodiment, source):
             close = getattr(part, "close", None)

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from qgf_core.errors import QGFError
+from qgf_core.rollouts import layout
 
 FPS = 15
 CHUNK_SIZE = 50
@@ -254,7 +255,7 @@ class RolloutWriter:
 
         datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury the recording's own bar
         self.root = Path(root)
-        recovery.check_dataset_path(self.root)
+        layout.check_dataset_path(self.root)
         self.repo_id = repo_id_for(self.root)
         self.features = features
         self._dataset: LeRobotDataset | None = None
@@ -292,8 +293,8 @@ class RolloutWriter:
                 recovery.acquire_lock(self.root)
                 self._dataset.finalize()  # an empty, valid dataset on disk before the first episode
             except OSError as exc:
-                if recovery.is_no_space(exc):
-                    raise recovery.no_space_error(self.root, exc, "create the dataset") from None
+                if layout.is_no_space(exc):
+                    raise layout.no_space_error(self.root, exc, "create the dataset") from None
                 raise
             self._dataset = None
             self._backup_info()
@@ -321,8 +322,6 @@ class RolloutWriter:
             shutil.rmtree(images)
 
     def add_frame(self, frame: dict) -> None:
-        from qgf_core.rollouts import recovery
-
         if frame.get("chunk.actions") is None:
             frame = {**frame, "chunk.actions": self._zeros_chunk}
         dataset = self._open()
@@ -330,14 +329,14 @@ class RolloutWriter:
         try:
             dataset.add_frame(frame)  # writes each camera image to a temporary PNG
         except OSError as exc:
-            if recovery.is_no_space(exc):
-                raise recovery.no_space_error(self.root, exc, doing) from None
+            if layout.is_no_space(exc):
+                raise layout.no_space_error(self.root, exc, doing) from None
             raise
         if self._image_errors.messages:
             message = self._image_errors.messages[-1]
             self._image_errors.messages.clear()
             if any(word in message for word in _NO_SPACE_WORDS) or _disk_full(self.root):
-                raise recovery.no_space_error(self.root, OSError(errno.ENOSPC, "No space left on device"), doing) from None
+                raise layout.no_space_error(self.root, OSError(errno.ENOSPC, "No space left on device"), doing) from None
             raise QGFError(f"lerobot could not write a camera image of this episode ({message}); every episode saved before is kept.")
 
     def save_episode(self) -> int:
@@ -357,15 +356,15 @@ class RolloutWriter:
             dataset.save_episode()
             dataset.finalize()
         except OSError as exc:  # PIL's UnidentifiedImageError (a truncated frame) is an OSError too
-            full = recovery.is_no_space(exc) or _disk_full(self.root)
+            full = layout.is_no_space(exc) or _disk_full(self.root)
             if not full:
                 raise
-            if not recovery.is_no_space(exc):
+            if not layout.is_no_space(exc):
                 exc = OSError(errno.ENOSPC, "No space left on device")
             self._abandon(dataset)
             with contextlib.suppress(Exception):  # the next open repairs whatever this could not
                 recovery.recover_recording(self.root, keep_lock=True)
-            raise recovery.no_space_error(self.root, exc, f"save episode {index}") from None
+            raise layout.no_space_error(self.root, exc, f"save episode {index}") from None
         self._dataset = None
         self._backup_info()
         return index
@@ -390,7 +389,7 @@ class RolloutWriter:
         """meta/info.json as of the last complete episode (lerobot rewrites info.json in place, so a kill
         at the wrong instant can leave it empty; recovery restores it from this copy)."""
         from qgf_core.files import write_json_atomic
-        from qgf_core.rollouts.recovery import INFO_BACKUP
+        from qgf_core.rollouts.layout import INFO_BACKUP
 
         with contextlib.suppress(OSError):  # a backup that cannot be written only weakens a later repair
             write_json_atomic(self.root / INFO_BACKUP, json.loads((self.root / INFO_FILE).read_text()))

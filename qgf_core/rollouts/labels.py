@@ -13,8 +13,8 @@ from pathlib import Path
 
 from qgf_core.errors import QGFError
 from qgf_core.files import read_versioned_json, write_json_atomic
+from qgf_core.rollouts.layout import LABELS_FILE, is_no_space, labels_path, no_space_error
 
-LABELS_FILE = "qgf_labels.json"
 LABELS_FORMAT = "qgf-labels"
 LABELS_VERSION = 1
 OUTCOMES = ("success", "failure", "timeout")  # a timeout is a failure, reported separately
@@ -31,10 +31,6 @@ class Label:
     @property
     def is_success(self) -> bool:
         return self.outcome == "success"
-
-
-def labels_path(dataset_dir: Path) -> Path:
-    return Path(dataset_dir) / LABELS_FILE
 
 
 def check_outcome(outcome: str) -> str:
@@ -65,8 +61,6 @@ def write_labels(dataset_dir: Path, labels: dict[int, Label]) -> None:
         "version": LABELS_VERSION,
         "episodes": {str(k): vars(v) for k, v in sorted(labels.items())},
     }
-    from qgf_core.rollouts.recovery import is_no_space, no_space_error
-
     try:
         write_json_atomic(labels_path(dataset_dir), payload)
     except OSError as exc:

@@ -28,11 +28,11 @@ from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS, rollout_frame
 from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import set_label
+from qgf_core.rollouts.layout import GUIDANCE_FILE
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
 from qgf_core.sim.configuration_sim import TASK
 
-GUIDANCE_LOG = "qgf_guidance.json"  # per-chunk guidance diagnostics beside the dataset
 
 
 @dataclass
@@ -227,7 +227,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
 def _append_diagnostics(root: Path, episode_index: int, diagnostics: list[dict]) -> None:
     import json
 
-    path = Path(root) / GUIDANCE_LOG
+    path = Path(root) / GUIDANCE_FILE
     payload = {"format": "qgf-guidance-log", "version": 1, "episodes": {}}
     if path.exists():
         payload = json.loads(path.read_text())
@@ -278,13 +278,14 @@ def record_session(
     config: RecordConfig,
     on_episode: Callable[[SessionProgress], None] | None = None,
     on_frame: Callable[[SessionProgress, int, float], None] | None = None,
-    episode_factory: Callable[[], tuple[Embodiment, ChunkSource]] | None = None,
+    run_episodes: Callable[[Any, RecordConfig, Callable[[EpisodeResult, int | None], None]], None] | None = None,
 ) -> SessionProgress:
     """Record `config.episodes` episodes after those already in the dataset; returns the figures.
 
-    With `config.workers > 1` and an `episode_factory` (a picklable callable that builds an
-    (embodiment, source) pair in a fresh process), episodes run in parallel worker processes; they
-    are seeded like the serial loop and written in episode order, so the dataset is the same.
+    `run_episodes(writer, config, finished=...)`, when given, runs the episodes instead of the serial loop
+    here and hands each result to `finished` in episode order: `qgf record --workers N` passes
+    `parallel.record_parallel` with its worker factory (the command chooses; this module does not import
+    the pool). The episodes are seeded like the serial loop, so the dataset is the same.
     """
     root = writer.root
     figures = SessionProgress()
@@ -300,10 +301,8 @@ def record_session(
             on_episode(figures)
 
     with sigterm_as_interrupt():
-        if config.workers > 1 and episode_factory is not None:
-            from qgf_core.rollouts.parallel import record_parallel
-
-            record_parallel(writer, config, episode_factory, finished)
+        if run_episodes is not None:
+            run_episodes(writer, config, finished=finished)
             return figures
         for _ in range(config.episodes):
             index = writer.num_episodes

@@ -31,7 +31,6 @@ on SIGKILL), and recovery only proceeds when it can take that lock.
 
 from __future__ import annotations
 
-import errno
 import fcntl
 import json
 import os
@@ -43,44 +42,11 @@ from typing import Any, Callable
 
 from qgf_core.errors import QGFError
 from qgf_core.files import write_json_atomic
-
-INFO = Path("meta") / "info.json"
-INFO_BACKUP = Path("meta") / "qgf_info_backup.json"
-STATS = Path("meta") / "stats.json"
-TASKS = Path("meta") / "tasks.parquet"
-SESSION_FILE = "qgf_session.json"
-LABELS_FILE = "qgf_labels.json"
-GUIDANCE_FILE = "qgf_guidance.json"
-# Everything a qgf recording directory may hold; a directory with anything else is never cleared.
-RECORDING_ENTRIES = {"meta", "data", "videos", "images", SESSION_FILE, LABELS_FILE, GUIDANCE_FILE}
-NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
-
-
-# ----------------------------------------------------------------------------------------------- paths
-
-
-def check_dataset_path(root: Path) -> None:
-    """Refuse, in one sentence, a dataset directory that cannot be one (a regular file on its path)."""
-    root = Path(root)
-    for part in (root, *root.parents):
-        if part.exists():
-            if not part.is_dir():
-                where = "is a regular file" if part == root else f"sits under {part}, which is a regular file"
-                raise QGFError(f"Cannot record into {root}: it {where}, not a directory; pass a --data-dir / --out that is a directory.")
-            return
-
-
-def is_no_space(exc: BaseException) -> bool:
-    return isinstance(exc, OSError) and exc.errno in NO_SPACE
-
-
-def no_space_error(root: Path, exc: OSError, doing: str) -> QGFError:
-    why = "the file size limit was reached" if exc.errno == errno.EFBIG else "no space is left on the disk"
-    return QGFError(
-        f"Could not {doing} in {root}: {why} ({os.strerror(exc.errno)}); every episode saved before is kept "
-        f"and readable, so free some space and continue with `qgf record --out {root} --resume`."
-    )
-
+from qgf_core.rollouts.labels import read_labels, write_labels
+from qgf_core.rollouts.layout import (
+    GUIDANCE_FILE, INFO, INFO_BACKUP, LABELS_FILE, RECORDING_ENTRIES, SESSION_FILE, STATS, TASKS, check_dataset_path, session_path,
+)
+from qgf_core.rollouts.session import EpisodeRecord, read_session, write_session
 
 # ----------------------------------------------------------------------------------------------- lock
 
@@ -230,9 +196,6 @@ def _parquet_files(base: Path) -> list[Path]:
 
 def scan_recording(root: Path) -> Scan:
     """Read what a recording directory holds and find its complete prefix of episodes."""
-    from qgf_core.rollouts.labels import read_labels
-    from qgf_core.rollouts.session import read_session, session_path
-
     root = Path(root)
     scan = Scan(root=root)
     info, problem = _json_or_none(root / INFO)
@@ -625,9 +588,6 @@ def _repair_stats(root: Path, kept_rows: list[EpisodeRow]) -> None:
 
 
 def _trim_qgf_files(scan: Scan, keep: int, report: RecoveryReport) -> None:
-    from qgf_core.rollouts.labels import write_labels
-    from qgf_core.rollouts.session import EpisodeRecord, write_session
-
     root = scan.root
     if any(i >= keep for i in scan.labels):
         write_labels(root, {i: label for i, label in scan.labels.items() if i < keep})

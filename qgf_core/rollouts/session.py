@@ -12,8 +12,8 @@ from typing import Any
 
 from qgf_core.errors import QGFError
 from qgf_core.files import read_versioned_json, write_json_atomic
+from qgf_core.rollouts.layout import SESSION_FILE, is_no_space, no_space_error, session_path
 
-SESSION_FILE = "qgf_session.json"
 SESSION_FORMAT = "qgf-session"
 SESSION_VERSION = 1
 
@@ -50,10 +50,6 @@ class Session:
         return {"format": SESSION_FORMAT, "version": SESSION_VERSION, **d}
 
 
-def session_path(dataset_dir: Path) -> Path:
-    return Path(dataset_dir) / SESSION_FILE
-
-
 def read_session(dataset_dir: Path) -> Session:
     path = session_path(dataset_dir)
     if not Path(dataset_dir).exists():
@@ -74,8 +70,6 @@ def read_session(dataset_dir: Path) -> Session:
 
 
 def write_session(dataset_dir: Path, session: Session) -> None:
-    from qgf_core.rollouts.recovery import is_no_space, no_space_error
-
     try:
         write_json_atomic(session_path(dataset_dir), session.to_dict())
     except OSError as exc:

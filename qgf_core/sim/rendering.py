@@ -20,7 +20,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 BACKENDS = ("egl", "osmesa")
 _PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
@@ -105,40 +104,3 @@ def _gl_renderer_name() -> str:
         return name.decode() if isinstance(name, bytes) else str(name or "")
     except Exception:  # noqa: BLE001 - only a detail for the report
         return ""
-
-
-def check_rendering(size: int = 64) -> dict:
-    """Render both cameras of the scene once: {"ok", "backend", "detail"} for `qgf doctor`."""
-    backend = select_backend()
-    try:
-        import numpy as np
-
-        from qgf_core.sim.configuration_sim import SimConfig
-        from qgf_core.sim.env import BottleToBoxEnv
-
-        env = BottleToBoxEnv(SimConfig(image_size=size))
-        try:
-            obs, _ = env.reset(seed=0)
-            start = time.perf_counter()
-            frames = 20
-            for _ in range(frames // 2):
-                env.render_cameras()
-            ms = (time.perf_counter() - start) / frames * 1000
-            context = getattr(getattr(env, "_renderer", None), "_gl_context", None)
-            if context is not None and hasattr(context, "as_current"):
-                with context.as_current():  # released after every frame: bind it to ask for its name
-                    gl = _gl_renderer_name()
-            else:
-                gl = _gl_renderer_name()
-        finally:
-            env.close()
-        images = obs["pixels"]
-        blank = [name for name, img in images.items() if int(np.ptp(img)) == 0]
-        if blank:
-            return {"ok": False, "backend": backend, "detail": f"camera(s) {blank} rendered a blank image"}
-        detail = f"{len(images)} cameras at {size}x{size}, {ms:.1f} ms/frame" + (f" ({gl})" if gl else "")
-        return {"ok": True, "backend": backend, "detail": detail}
-    except Exception as exc:  # noqa: BLE001 - doctor reports any failure as one line
-        others = [b for b in BACKENDS if b != backend]
-        hint = f"; MUJOCO_GL={others[0]} may work" if others and _probe(others[0])[0] else ""
-        return {"ok": False, "backend": backend, "detail": f"{type(exc).__name__}: {exc}{hint}"}
