@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import shutil
 import tempfile
 import time
@@ -89,15 +90,16 @@ def main() -> None:
     import numpy as np
 
     from qgf_core import __version__
-    from qgf_core.critic import critic_identity, load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import critic_identity, load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
     from qgf_core.paths import shipped_critic_dir
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
-    from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_batched, record_session
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
     from qgf_core.sim.configuration_sim import ACTION_NAMES, CAMERAS, STATE_NAMES
 
     policy = load_policy(None, device="cpu")
@@ -142,7 +144,9 @@ def main() -> None:
         before = collections.Counter(clock.seconds)
         t0 = time.perf_counter()
         figures = record_session(SimEmbodiment(env), run["source"], run["writer"], run["session"], config,
-                                 embodiment_factory=lambda: _KeptOpen(timed_env()))
+                                 run_episodes=None if mode != "batched" else functools.partial(
+                                     record_batched, embodiment=SimEmbodiment(env), source=run["source"],
+                                     embodiment_factory=lambda: _KeptOpen(timed_env())))
         run["wall_s"] += time.perf_counter() - t0
         run["episodes"] += figures.done
         run["outcomes"] += [r.outcome for r in figures.results]
@@ -218,7 +222,7 @@ class _KeptOpen:
 
 
 def _critic_beta(critic_dir: Path) -> float:
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     return GuidanceConfig().beta
 

@@ -5,13 +5,15 @@ of `recorder.py` (or its worker pool, `parallel.py`) behind a progress bar.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
-from qgf_core.rollouts.recorder import RecordConfig, SessionProgress, SimEmbodiment, episode_seed, record_session
+from qgf_core.rollouts.parallel import record_parallel
+from qgf_core.rollouts.recorder import RecordConfig, SessionProgress, SimEmbodiment, episode_seed, record_batched, record_session
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
 from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
@@ -144,7 +146,7 @@ def _chunk_source(request: RecordRequest, seed: int):
         # What the server runs (policy, critic, guidance) is what this session records.
         return source, source.policy_identity, source.critic_identity, source.guidance, list(source.camera_keys) or None
 
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     device = resolve_device(request.device)
     policy = load_policy(request.policy, device=device)
@@ -159,8 +161,8 @@ def _load_critic(request: RecordRequest, policy, device: str):
     """(critic or None, GuidanceConfig or None, critic identity or None) for an in-process source."""
     if request.critic_dir is None:
         return None, None, None
-    from qgf_core.critic import critic_identity, load_critic
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.critic.artifact import critic_identity, load_critic
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     critic = load_critic(request.critic_dir, policy=policy.identity, token_form=policy.token_form, device=device)
     return critic, request.guidance or GuidanceConfig(), critic_identity(request.critic_dir)
@@ -182,8 +184,8 @@ class SimEpisodeFactory:
 
     def __call__(self):
         from qgf_core.device import resolve_device
-        from qgf_core.guidance import GuidanceConfig
-        from qgf_core.policy import load_policy
+        from qgf_core.guidance.configuration_guidance import GuidanceConfig
+        from qgf_core.policy.loading import load_policy
         from qgf_core.rollouts.sources import LocalPolicySource
 
         device = resolve_device(self.device)
@@ -196,7 +198,8 @@ class SimEpisodeFactory:
 
     def embodiment(self) -> SimEmbodiment:
         """One more simulator (episodes in flight with --batch share the worker's policy)."""
-        from qgf_core.sim import BottleToBoxEnv, SimConfig
+        from qgf_core.sim.configuration_sim import SimConfig
+        from qgf_core.sim.env import BottleToBoxEnv
 
         return SimEmbodiment(BottleToBoxEnv(SimConfig(image_size=self.image_size, distractor=self.distractor, timeout_s=self.timeout_s)))
 
@@ -222,7 +225,9 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
                                      stop=request.operator_stop)
         return embodiment, features, robot.name
 
-    from qgf_core.sim import BottleToBoxEnv, SimConfig
+    from qgf_core.sim.configuration_sim import SimConfig
+
+    from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=request.image_size, distractor=request.distractor, timeout_s=request.timeout_s))
     size = (request.image_size, request.image_size)
@@ -270,11 +275,15 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         raise QGFError(f"--noise-scale must be a positive number (got {request.noise_scale}).")
     source, policy_id, critic_id, guidance, policy_cameras = _chunk_source(request, seed)
     embodiment, features, robot_type = _embodiment(request, request.video)
-    factory = None
+    run_episodes = None  # the serial loop of recorder.record_session, or the worker pool of parallel.py
     if parallel:
         factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
                                     seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
                                     distractor=request.distractor, timeout_s=request.timeout_s)
+        run_episodes = functools.partial(record_parallel, factory=factory)
+    elif config.batch > 1:
+        run_episodes = functools.partial(record_batched, embodiment=embodiment, source=source,
+                                         embodiment_factory=lambda: _embodiment(request, request.video)[0])
     beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
     condition = request.condition or _default_condition(critic_id, guidance, beta)
@@ -310,13 +319,8 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                 rate = (figures.steps + frames) / max(figures.wall_s + wall_s, 1e-9)
                 bar.update(task, info=f"{figures.successes} successes, {rate:.0f} steps/s (episode frame {frames})")
 
-            more = None
-            if config.batch > 1:
-                def more():
-                    return _embodiment(request, request.video)[0]
             return record_session(embodiment, source, writer, session, config, on_episode=on_episode,
-                                  on_frame=None if parallel or config.batch > 1 else on_frame, episode_factory=factory,
-                                  embodiment_factory=more)
+                                  on_frame=None if run_episodes is not None else on_frame, run_episodes=run_episodes)
     finally:
         for part in (embodiment, source):
             close = getattr(part, "close", None)

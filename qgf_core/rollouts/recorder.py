@@ -30,11 +30,11 @@ from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS, rollout_frame
 from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import set_label
+from qgf_core.rollouts.layout import GUIDANCE_FILE
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
 from qgf_core.sim.configuration_sim import TASK
 
-GUIDANCE_LOG = "qgf_guidance.json"  # per-chunk guidance diagnostics beside the dataset
 FRAME_MODES = ("all", "decisions")  # what a session stores: every frame, or the frames where a chunk was produced
 
 
@@ -310,7 +310,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
 def _append_diagnostics(root: Path, episode_index: int, diagnostics: list[dict]) -> None:
     import json
 
-    path = Path(root) / GUIDANCE_LOG
+    path = Path(root) / GUIDANCE_FILE
     payload = {"format": "qgf-guidance-log", "version": 1, "episodes": {}}
     if path.exists():
         payload = json.loads(path.read_text())
@@ -362,17 +362,15 @@ def record_session(
     config: RecordConfig,
     on_episode: Callable[[SessionProgress], None] | None = None,
     on_frame: Callable[[SessionProgress, int, float], None] | None = None,
-    episode_factory: Callable[[], tuple[Embodiment, ChunkSource]] | None = None,
-    embodiment_factory: Callable[[], Embodiment] | None = None,
+    run_episodes: Callable[[Any, RecordConfig, Callable[[EpisodeResult, int | None], None]], None] | None = None,
 ) -> SessionProgress:
     """Record `config.episodes` episodes after those already in the dataset; returns the figures.
 
-    With `config.workers > 1` and an `episode_factory` (a picklable callable that builds an
-    (embodiment, source) pair in a fresh process), episodes run in parallel worker processes; they
-    are seeded like the serial loop and written in episode order, so the dataset is the same.
-    With `config.batch > 1` and an `embodiment_factory` (more simulators), that many episodes run in
-    lockstep here (in each worker with `workers > 1`) and their decisions are batched
-    (`run_episodes_batched`); the source must offer `fork` and `next_chunks` (LocalPolicySource does).
+    `run_episodes(writer, config, finished=...)`, when given, runs the episodes instead of the serial loop
+    here and hands each result to `finished` in episode order: `qgf record --workers N` passes
+    `parallel.record_parallel` with its worker factory, `--batch K` passes `record_batched` with more
+    simulators (the command chooses; this module does not import the pool). The episodes are seeded
+    like the serial loop, so the dataset is the same.
     """
     root = writer.root
     figures = SessionProgress()
@@ -388,13 +386,8 @@ def record_session(
             on_episode(figures)
 
     with sigterm_as_interrupt():
-        if config.workers > 1 and episode_factory is not None:
-            from qgf_core.rollouts.parallel import record_parallel
-
-            record_parallel(writer, config, episode_factory, finished)
-            return figures
-        if config.batch > 1 and embodiment_factory is not None:
-            record_batched(embodiment, embodiment_factory, source, writer, config, finished)
+        if run_episodes is not None:
+            run_episodes(writer, config, finished=finished)
             return figures
         for _ in range(config.episodes):
             index = writer.num_episodes
@@ -411,9 +404,11 @@ def record_session(
     return figures
 
 
-def record_batched(embodiment: Embodiment, embodiment_factory: Callable[[], Embodiment], source, writer, config: RecordConfig,
-                   finished: Callable[[EpisodeResult, int | None], None]) -> None:
-    """`config.episodes` episodes, `config.batch` of them in flight in this process, written in order."""
+def record_batched(writer, config: RecordConfig, finished: Callable[[EpisodeResult, int | None], None], *,
+                   embodiment: Embodiment, embodiment_factory: Callable[[], Embodiment], source) -> None:
+    """`config.episodes` episodes, `config.batch` of them in flight in this process, written in order
+    (a `run_episodes` for `record_session`: `embodiment` is the command's simulator, `embodiment_factory`
+    builds the others, `source` must offer `fork` and `next_chunks`)."""
     first = writer.num_episodes
     jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i)) for i in range(first, first + config.episodes)]
     embodiments = [embodiment] + [embodiment_factory() for _ in range(min(config.batch, len(jobs)) - 1)]
