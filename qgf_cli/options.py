@@ -41,7 +41,7 @@ def _guidance_defaults():
 
 _G = _guidance_defaults()
 GUIDANCE_OPTIONS: dict[str, tuple[type, typer.models.OptionInfo]] = {
-    "beta": (float, typer.Option("--beta", help="Guidance strength: v_guided = v - clip(g)/beta (smaller is stronger; inf disables).")),
+    "beta": (Optional[float], typer.Option("--beta", help="Guidance strength: v_guided = v - clip(g)/beta (smaller is stronger; inf disables). Default: the critic's own, measured and stored in its config.json (guidance.beta; the shipped critic's is 0.25), else the paper's 2.", show_default=False)),
     "clip_norm": (float, typer.Option("--clip-norm", help="Clip the critic gradient to this L2 norm per chunk (0: no clipping).")),
     "last_k_steps": (Optional[int], typer.Option("--last-k-steps", help="Guide only the last K of the flow steps (default: all).", show_default=False)),
     "ensemble": (str, typer.Option("--ensemble", help="How critic ensemble members combine: mean or mean_minus_std.")),
@@ -54,7 +54,7 @@ GUIDANCE_OPTIONS: dict[str, tuple[type, typer.models.OptionInfo]] = {
     "diagnose_unguided": (bool, typer.Option("--diagnose-unguided/--no-diagnose-unguided", help="Also score the unguided chunk from the same noise (Q before guidance).")),
 }
 _GUIDANCE_DEFAULTS = {
-    "beta": _G.beta, "clip_norm": _G.clip_norm if _G.clip_norm is not None else 0.0, "last_k_steps": _G.last_k_steps,
+    "beta": None, "clip_norm": _G.clip_norm if _G.clip_norm is not None else 0.0, "last_k_steps": _G.last_k_steps,
     "ensemble": _G.ensemble_aggregation, "ensemble_std_k": _G.ensemble_std_k, "gate": _G.gate, "gate_alpha": _G.gate_alpha,
     "gate_m_min": _G.gate_m_min, "best_of_n": _G.best_of_n, "best_of_n_unguided": not _G.best_of_n_guided,
     "diagnose_unguided": _G.diagnose_unguided,
@@ -65,12 +65,15 @@ def guidance_from_options(values: dict):
     """The option values -> one validated GuidanceConfig (its __post_init__ gives the one-sentence errors)."""
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
-    return GuidanceConfig(
-        beta=values["beta"], clip_norm=values["clip_norm"], last_k_steps=values["last_k_steps"],
+    config = GuidanceConfig(
+        beta=values["beta"] if values["beta"] is not None else GuidanceConfig.beta, clip_norm=values["clip_norm"], last_k_steps=values["last_k_steps"],
         ensemble_aggregation=values["ensemble"], ensemble_std_k=values["ensemble_std_k"], gate=values["gate"],
         gate_alpha=values["gate_alpha"], gate_m_min=values["gate_m_min"], best_of_n=values["best_of_n"],
         best_of_n_guided=not values["best_of_n_unguided"], diagnose_unguided=values["diagnose_unguided"],
     )
+    # Not a field (sessions store the config): whether --beta was typed, so the critic's own default may apply.
+    config.beta_given = values["beta"] is not None
+    return config
 
 
 def guidance_options(func):

@@ -44,7 +44,12 @@ def command(
     """
     from qgf_core.paths import resolve_critic
 
-    critic_dir = None if no_critic else resolve_critic(critic or "latest", data_dir)
+    critic_dir = None if no_critic else resolve_critic(critic or "latest", data_dir, say=typer.echo)
+    if critic_dir is not None:
+        from qgf_core.critic.artifact import guidance_for
+
+        guidance, why = guidance_for(critic_dir, guidance, getattr(guidance, "beta_given", True))
+        typer.echo(f"Beta {guidance.beta:g}: {why}.")
     from qgf_core.lerobot_policy.export import write_policy_folder
 
     folder = write_policy_folder(

@@ -70,7 +70,7 @@ def command(
 
     Example: qgf record --episodes 40 --seed 100000
 
-    Example: qgf record --episodes 40 --critic latest --beta 2 --seed 100000
+    Example: qgf record --episodes 40 --critic shipped --seed 100000     (QGF at the critic's own beta)
 
     Example: qgf record --episodes 500 --workers 2 --scene-repeats 4 --condition critic-data --seed 0
 
@@ -84,10 +84,15 @@ def command(
     from qgf_core.paths import raw_dir, resolve_critic
 
     console = Console(stderr=True)
-    beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
-    critic_dir = resolve_critic(critic, data_dir)
+    critic_dir = resolve_critic(critic, data_dir, say=lambda text: console.print(f"[yellow]{text}[/yellow]"))
     if server is not None and critic is not None:
         raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
+    if critic_dir is not None:
+        from qgf_core.critic.artifact import guidance_for
+
+        guidance, why = guidance_for(critic_dir, guidance, getattr(guidance, "beta_given", True))
+        console.print(f"Guided by critic {critic_dir.name} at beta {guidance.beta:g}: {why}.")
+    beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
     # With --server the server's critic decides the default condition (filled in once it has answered).
     shown = condition or ("served" if server is not None else default_condition(critic, guidance))
     name = name or (out.name if out is not None else default_name(shown))

@@ -44,7 +44,8 @@ def command(
     Defaults: the newest critic under data/critics/, the policy recorded in that critic, 127.0.0.1:8080.
     Every chunk is logged (policy and guidance time, Q before and after guidance) to data/serve/. Stop with Ctrl-C.
 
-    Example: [bold]qgf serve --beta 2[/bold]
+    Example: [bold]qgf serve[/bold]   (the newest critic, or the shipped one, at its own measured beta)
+    Example: [bold]qgf serve --beta 2[/bold]   (the paper's beta)
     Example: [bold]qgf serve --no-critic --policy path/to/smolvla --port 9000[/bold]
     Robot side (unchanged lerobot): [bold]python -m lerobot.async_inference.robot_client --server_address=127.0.0.1:8080 --policy_type=smolvla --pretrained_name_or_path=qgf-served --actions_per_chunk=50 --robot.type=...[/bold]
     """
@@ -58,9 +59,17 @@ def command(
     from qgf_core.serve import SERVED_POLICY, ServeConfig
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one line per message, even in a pipe
+    critic_dir = None
+    if not no_critic:
+        from qgf_core.critic.artifact import guidance_for
+        from qgf_core.paths import resolve_critic
+
+        critic_dir = resolve_critic(critic or "latest", data_dir, say=lambda text: console.print(escape(text)))
+        guidance, why = guidance_for(critic_dir, guidance, getattr(guidance, "beta_given", True))
+        console.print(escape(f"Critic {critic_dir} ({'--critic ' + critic if critic else 'the default, --critic latest'}), beta {guidance.beta:g}: {why}."))
     beta = guidance.beta
     config = ServeConfig(
-        host=host, port=port, allow_remote=allow_remote, policy=policy, critic=None if no_critic else (critic or "latest"),
+        host=host, port=port, allow_remote=allow_remote, policy=policy, critic=None if no_critic else str(critic_dir),
         guidance=guidance, device=device, fps=fps, log_every=log_every, log_path=log_file, data_dir=data_dir, noise_seed=seed,
     )
     from qgf_core.serve.configuration_serve import check_bind_address

@@ -52,6 +52,7 @@ def command(
     zero_init_head: Annotated[Optional[bool], typer.Option("--zero-init-head/--random-init-head", help=f"Start Q at exactly 0 for every input (no inherited offset) {_FROM_PRESET}.", show_default=False)] = None,
     num_workers: Annotated[Optional[int], typer.Option("--num-workers", min=0, help="DataLoader worker processes reading the chunk store.", show_default=False)] = None,
     quality: Annotated[bool, typer.Option("--quality/--no-quality", help="After training, measure the critic on the validation episodes (AUROC, calibration, action spread) and save quality.json/png.")] = True,
+    init_from: Annotated[Optional[str], typer.Option("--init-from", help="Start from a deployed critic's weights (a directory, latest or shipped): the loop's round k+1 continues round k's critic on the new data. The architecture is the starting critic's.", show_default=False)] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue run NAME from its last checkpoint (its saved settings are kept; --epochs/--steps may be raised).")] = False,
     data_dir: DataDirOpt = None,
 ) -> None:
@@ -66,6 +67,8 @@ def command(
     Example: qgf train --preset paper --name paper-critic  (the paper's Transformer, 20 epochs, TD selection)
 
     Example: qgf train --target iql --steps 6000 --members 3 --name iql3
+
+    Example: qgf train data/chunks-r1.h5 --init-from shipped --contrast-weight 1 --select-by last --name r1   (a round of the loop)
     """
     from dataclasses import replace
 
@@ -91,11 +94,20 @@ def command(
     architecture = given(arch=arch, dim_model=dim_model, n_layers=layers, n_heads=heads, dropout=dropout, zero_init_head=zero_init_head)
     if dim_model is not None and arch in (None, "transformer") and base_critic.arch == "transformer":
         architecture["dim_feedforward"] = 4 * dim_model  # the paper's ratio, kept when the width changes
+    start = paths.resolve_critic(init_from, data_dir) if init_from is not None else None
+    if start is not None:
+        from qgf_core.critic.artifact import read_critic_config
+        from qgf_core.critic.configuration_critic import CriticConfig
+
+        if architecture:
+            raise QGFError("--init-from takes the starting critic's architecture; leave out --arch/--dim-model/--layers/--heads/--dropout/--zero-init-head.")
+        base_critic = CriticConfig.from_dict(read_critic_config(start)["architecture"])
     critic_config = replace(base_critic, **architecture)
     iql = replace(base_train, **given(
         expectile=expectile, discount=discount, polyak=polyak, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, batch_size=batch_size,
         grad_clip=grad_clip, epochs=epochs, steps=steps, eval_every=eval_every, target=target, select_by=select_by,
         members=members, seed=seed, num_workers=num_workers, contrast_weight=contrast_weight, contrast_pairs=contrast_pairs,
+        init_from=str(start) if start is not None else None,
     ))
     if epochs is not None and steps is None:
         iql = replace(iql, steps=None)  # --epochs alone means an epoch budget, even on a step-budget preset

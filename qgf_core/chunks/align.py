@@ -229,7 +229,9 @@ def split_episodes(plans: list[EpisodePlan], val_episodes: int | None, seed: int
         # seeded order until the validation episodes are reached (no outcome stratification then).
         groups: dict[tuple, list[int]] = {}
         for i in order:
-            key = (plans[i].dataset.name, plans[i].scene) if plans[i].scene is not None else (plans[i].dataset.name, "episode", plans[i].episode_index)
+            # Keyed by the scene seed alone: the loop records one scene frozen and guided in two sessions,
+            # and their first observations are identical, so the scene goes to one side in both.
+            key = ("scene", plans[i].scene) if plans[i].scene is not None else (plans[i].dataset.name, "episode", plans[i].episode_index)
             groups.setdefault(key, []).append(i)
         keys = sorted(groups, key=str)
         chosen = set()
@@ -447,7 +449,8 @@ def align(
             loop_seconds = time.perf_counter() - t_write  # before the bar's own teardown
         # Chunk spacing used for each rebuilt dataset (sampler datasets keep the points they recorded).
         rebuilt = sorted({p.dataset for p in plans if p.chunk_source == SOURCE_REBUILT})
-        extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt}}
+        extra = {"replan_every": {p.name: _replan_every(replan_every, sessions[p]) for p in rebuilt},
+                 "sessions": {p.name: session_provenance(sessions[p], sum(q.dataset == p for q in plans)) for p in datasets}}
         t_commit = time.perf_counter()
         if previous is not None:
             writer.carry_tokens(previous, np.array(carry_new, np.int64), np.array(carry_old, np.int64))
@@ -467,6 +470,22 @@ def align(
                         frames=table.frames, seconds=time.perf_counter() - t0, write_seconds=write_seconds,
                         frames_per_s=table.frames / max(write_seconds, 1e-9), tokens_kept=len(carry_new),
                         tokens_before=len(old_rows), tokens_note=tokens_note, removed_temps=writer.removed_temps)
+
+
+def session_provenance(session, episodes: int) -> dict:
+    """What the store keeps about the session a dataset came from: the loop's critic data mixes the frozen
+    policy's rollouts with guided ones, and training and quality figures tell them apart by this."""
+    if session is None:
+        return {"condition": None, "critic": None, "beta": None, "episodes": episodes}
+    critic = session.critic or None
+    return {
+        "condition": session.condition,
+        "critic": None if critic is None else {k: critic.get(k) for k in ("name", "fingerprint")},
+        "beta": session.beta,
+        "guidance": session.guidance,
+        "frames": session.frames,
+        "episodes": episodes,
+    }
 
 
 def _replan_every(given: int | None, session) -> int:

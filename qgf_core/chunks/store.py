@@ -189,6 +189,16 @@ class ChunkStore:
             "episode": c["episode"][:][rows].astype(np.int64),
         }
 
+    def sessions(self) -> dict[str, dict]:
+        """dataset name -> the recording session's provenance (condition, critic, beta; see align), {} for older stores."""
+        return read_json_attr(self.f, "sessions", {}) or {}
+
+    def episode_guided(self) -> np.ndarray:
+        """(E,) bool: the episode was recorded by a guided (critic-steered) policy."""
+        sessions = self.sessions()
+        names = [_str(n) for n in self.f["episodes/dataset"][:]]
+        return np.array([bool((sessions.get(n) or {}).get("critic")) for n in names], dtype=bool)
+
     def token_rows(self) -> dict[tuple[str, int, int], int]:
         """(dataset name, episode index, frame index) -> /frames row, for the frames that have visual tokens."""
         e = self.f["episodes"]

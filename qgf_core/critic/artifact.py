@@ -180,3 +180,19 @@ def critic_identity(directory: str | os.PathLike) -> dict:
         "selected_epoch": config.get("selected_epoch"),
         "val_td_loss": config.get("val_td_loss"),
     }
+
+
+def guidance_for(directory: str | os.PathLike, guidance, beta_given: bool = True):
+    """(GuidanceConfig, why) for guiding with the critic in `directory`: `guidance` as given, except that a
+    beta nobody typed becomes the critic's own (config.json "guidance": {"beta": ..., "measured": ...}),
+    the strength measured best for it; the paper's beta 2 rarely carries over to another critic's scale."""
+    from dataclasses import replace
+
+    own = (read_critic_config(directory).get("guidance") or {})
+    if beta_given or own.get("beta") is None:
+        why = "--beta as given" if beta_given else "the paper's default (this critic stores no beta of its own)"
+        return guidance, why
+    beta = float(own["beta"])
+    chosen = replace(guidance, beta=beta)
+    chosen.beta_given = False
+    return chosen, "the critic's own, measured for it (config.json guidance; --beta overrides)"

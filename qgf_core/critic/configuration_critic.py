@@ -85,6 +85,7 @@ class IQLConfig:
     members: int = 1  # K independently seeded critics (each with its own V), deployed as one K-headed critic
     seed: int = 0  # member k uses seed + k for its initialisation and data order; dropout draws from torch's RNG seeded with seed
     num_workers: int = 0  # DataLoader worker processes reading the chunk store
+    init_from: str | None = None  # a deployed critic whose weights start every member (the loop: round k+1 from round k); None: random
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:

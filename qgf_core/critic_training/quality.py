@@ -85,6 +85,39 @@ def same_observation_ranking(q: np.ndarray, success: np.ndarray, keys: list[byte
     }
 
 
+def by_policy(q: np.ndarray, success: np.ndarray, returns: np.ndarray, phase: np.ndarray, guided: np.ndarray,
+              keys: list[bytes]) -> dict:
+    """The figures that matter for guidance, on the frozen policy's chunks and on guided ones apart.
+
+    Guidance takes Q where the frozen data never was; a critic is only as good as its figures on the
+    chunks the guided sampler picks, against their realized outcomes: AUROC, calibration (mean Q
+    beside the mean realized return, the share above 1 where a success target lives in [0, 1]), the
+    first chunk (which decides most episodes) and same-observation ranking. "mixed_first_chunks" ranks
+    the first chunks of scenes recorded by both policies (same scene and noise) against each other.
+    """
+    out: dict[str, dict] = {}
+    first = phase == 0
+    for name, sel in (("frozen", ~guided), ("guided", guided)):
+        if not sel.any():
+            continue
+        rows = np.flatnonzero(sel)
+        out[name] = {
+            "chunks": int(sel.sum()),
+            "auroc_all": auroc(q[sel], success[sel]),
+            "q_mean": float(q[sel].mean()),
+            "return_mean": float(returns[sel].mean()),
+            "q_above_1": float((q[sel] > 1).mean()),
+            "q_return_mse": float(np.mean((q[sel] - returns[sel]) ** 2)),
+            "first_chunk_q": float(q[sel & first].mean()) if (sel & first).any() else float("nan"),
+            "first_chunk_success": float(success[sel & first].mean()) if (sel & first).any() else float("nan"),
+            **same_observation_ranking(q[rows], success[rows], [keys[i] for i in rows]),
+        }
+    if guided.any() and (~guided).any():
+        rows = np.flatnonzero(first)
+        out["mixed_first_chunks"] = same_observation_ranking(q[rows], success[rows], [keys[i] for i in rows])
+    return out
+
+
 def _q_values(critic, view, device: str, batch_size: int = 512) -> np.ndarray:
     import torch
 
@@ -158,6 +191,7 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
         episode = np.asarray(store.f["chunks/episode"][:])[d.rows]
         outcomes = np.asarray([o.decode() if isinstance(o, bytes) else str(o) for o in store.f["episodes/outcome"][:]])
         frame_index = np.asarray(store.f["frames/frame_index"][:])[d.frame]
+        guided = store.episode_guided()[episode]
     outcome = outcomes[episode]
     success = outcome == "success"
     chunk_size = int(config.get("chunk_size", 50))
@@ -179,7 +213,9 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
         "q_return_mse": float(np.mean((q - view.returns) ** 2)),
     }
     # Chunks from identical observations (the first chunk of a repeated scene): does Q rank the actions?
-    figures.update(same_observation_ranking(q, success, view.observation_keys()))
+    keys = view.observation_keys()
+    figures.update(same_observation_ranking(q, success, keys))
+    figures["by_policy"] = by_policy(q, success, view.returns, phase, guided, keys)
     if policy is not None:
         rng = np.random.default_rng(seed)
         frames = np.unique(d.frame)
@@ -188,6 +224,15 @@ def critic_quality(critic_dir: str | os.PathLike, chunk_file: str | os.PathLike 
     view.close()
     figures["_plot"] = {"q": q.tolist(), "returns": view.returns.tolist(), "phase": phase.tolist(), "success": success.tolist()}
     return figures
+
+
+def _finite_or_none(value):
+    """Strict JSON: a figure that could not be computed (NaN) is null, at any depth."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def write_quality(critic_dir: str | os.PathLike, figures: dict) -> Path:
@@ -203,7 +248,7 @@ def write_quality(critic_dir: str | os.PathLike, figures: dict) -> Path:
 
     critic_dir = Path(critic_dir)
     plot = figures.get("_plot")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in figures.items() if k != "_plot"}
+    clean = _finite_or_none({k: v for k, v in figures.items() if k != "_plot"})
     write_json_atomic(critic_dir / QUALITY_FILE, clean)
     config = read_critic_config(critic_dir)
     config["quality"] = clean

@@ -106,16 +106,50 @@ def _build_members(critic_config: CriticConfig, iql: IQLConfig, info, accelerato
     from qgf_core.critic_training.iql import IQLMember
     from qgf_core.critic.modeling_critic import build_critic, build_value
 
+    start = _init_weights(iql.init_from, critic_config, info) if iql.init_from else None
     members = []
     for k in range(iql.members):
         torch.manual_seed(iql.seed + k)  # independent initialisation per member
         q = build_critic(critic_config, info.state_dim, info.token_shape, info.action_dim, info.chunk_size)
+        if start is not None:  # warm start: member k continues from member k of the earlier critic (cycling)
+            q.load_state_dict(start[k % len(start)])
         v = build_value(critic_config, info.state_dim, info.token_shape)
         q_target = copy.deepcopy(q).eval().requires_grad_(False)
         q_opt = torch.optim.AdamW(q.parameters(), lr=iql.lr, weight_decay=iql.weight_decay)
         v_opt = torch.optim.AdamW(v.parameters(), lr=iql.lr, weight_decay=iql.weight_decay)
         members.append(IQLMember(q=q, q_target=q_target, v=v, q_opt=q_opt, v_opt=v_opt))
     return members
+
+
+def _init_weights(init_from: str, critic_config: CriticConfig, info) -> list[dict]:
+    """The per-member Q weights of a deployed critic to start from, after checking it fits this run."""
+    from qgf_core.critic.artifact import load_critic, read_critic_config
+
+    config = read_critic_config(init_from)
+    if CriticConfig.from_dict(config["architecture"]) != critic_config:
+        raise QGFError(f"--init-from {init_from} has another architecture than this run; leave out the architecture options "
+                       "(the run takes the preset's), or train from scratch.")
+    if (config["state_dim"], tuple(config["token_shape"]), config["action_dim"]) != (info.state_dim, tuple(info.token_shape), info.action_dim):
+        raise QGFError(f"--init-from {init_from} was trained on other state / token / action sizes than this chunk store.")
+    critic = load_critic(init_from, policy=info.policy, token_form=info.token_form)
+    members = critic.members if hasattr(critic, "members") else [critic]
+    return [{k: v.clone() for k, v in m.state_dict().items()} for m in members]
+
+
+def lineage(init_from: str | None, store_sessions: dict) -> list[dict]:
+    """The rounds a critic learned from: its starting critic's rounds, then this run's chunk store
+    (each session's condition, critic and episodes), so provenance names every round of the loop."""
+    rounds: list[dict] = []
+    if init_from:
+        from qgf_core.critic.artifact import read_critic_config
+
+        start = read_critic_config(init_from)
+        rounds = list(start.get("lineage") or [{"round": 0, "critic": Path(init_from).name, "data": start.get("chunk_file"),
+                                                "episodes": (start.get("quality") or {}).get("val_episodes")}])
+    rounds.append({"round": len(rounds), "init_from": Path(init_from).name if init_from else None,
+                   "sessions": {name: {k: v for k, v in s.items() if k in ("condition", "critic", "beta", "episodes")}
+                                for name, s in store_sessions.items()}})
+    return rounds
 
 
 def _prepare(members, accelerator) -> None:
@@ -323,6 +357,10 @@ def train_critic(
 
     accelerator = make_accelerator(device)
     members = _build_members(critic_config, iql, info, accelerator)
+    from qgf_core.chunks.store import open_store
+
+    with open_store(chunk_file) as store:
+        rounds_learned = lineage(iql.init_from, store.sessions())
     curves: list[dict] = []
     best_epoch, best_loss, start_round = 0, float("inf"), 0
     _prepare(members, accelerator)
@@ -446,7 +484,7 @@ def train_critic(
                         val_td_loss=td_loss,
                         train={**iql.to_dict(), "world_size": world},
                         extra={"val_td_loss_members": td_losses, "selected_step": last, "val_return_loss": return_loss,
-                               "selected_by": iql.select_by, "finished": False},
+                               "selected_by": iql.select_by, "finished": False, "lineage": rounds_learned},
                     )
                 write_curves(critic_dir, curves, best_epoch)
                 _save_run_state(
