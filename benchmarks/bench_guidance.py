@@ -161,9 +161,7 @@ def main() -> None:
     print(f"import times: {result['import_s']}")
 
     from qgf_core.policy.frozen import FrozenPolicy
-
     from qgf_core.policy.loading import load_policy
-
     from qgf_core.policy.tiny import build_tiny_policy, make_smolvla
     from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES
 

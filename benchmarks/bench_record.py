@@ -58,9 +58,7 @@ def critic_for_bench(spec: str | None, policy, work: Path) -> tuple[Path, str]:
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)

@@ -1,4 +1,4 @@
-"""Files every step writes and reads: atomic publishing and versioned JSON.
+"""Files every step writes and reads: atomic publishing, versioned JSON, and the file hash.
 
 Writes (sessions, labels, critics, plots, the chunk store): to a temp file `.<name>.<random>.tmp` beside
 the target, then `publish` (ordinary permissions under the umask, `os.replace`). Leftover temp files
@@ -11,6 +11,7 @@ missing, corrupt, foreign or newer file into one sentence that names it.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -107,3 +108,17 @@ def read_versioned_json(path: str | os.PathLike, format: str, version: int, *, f
     if found != version:
         raise SchemaMismatch(f"{path} is {format} version {found!r} but this qgf reads version {version}; {fix}.")
     return data
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    write_bytes_atomic(path, text.encode())
+
+
+def file_sha256(path: str | os.PathLike, block: int = 1 << 22) -> str:
+    """Hex sha256 of a file's bytes, read in blocks: the one hash qgf names files by (policy and critic
+    fingerprints are its first 16 digits, a critic records its chunk store's in full)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            digest.update(chunk)
+    return digest.hexdigest()

@@ -166,7 +166,6 @@ def main() -> None:
     from qgf_core.policy.loading import load_policy
     from qgf_core.probe.configuration_probe import ProbeConfig
     from qgf_core.probe.probe import Prober, plan_states, read_probe_result
-
     from qgf_core.chunks.store import open_store
 
     truth = read_probe_result(args.truth)

@@ -69,3 +69,18 @@ def test_versioned_json_reads_the_current_version(tmp_path):
     path = tmp_path / "x.json"
     write_json_atomic(path, {"format": "qgf-thing", "version": 2, "k": [1]})
     assert read_versioned_json(path, "qgf-thing", 2, fix="re-run it")["k"] == [1]
+
+
+def test_file_sha256_reads_in_blocks_and_is_the_fingerprint_of_policies_and_critics(tmp_path):
+    import hashlib
+
+    from qgf_core.files import file_sha256, write_text_atomic
+    from qgf_core.policy.loading import fingerprint
+
+    path = tmp_path / "model.safetensors"
+    data = bytes(range(256)) * 1000 + b"tail"
+    path.write_bytes(data)
+    assert file_sha256(path, block=1000) == file_sha256(path) == hashlib.sha256(data).hexdigest()
+    assert fingerprint(path) == hashlib.sha256(data).hexdigest()[:16]
+    write_text_atomic(tmp_path / "a.txt", "text\n")
+    assert (tmp_path / "a.txt").read_text() == "text\n" and [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []

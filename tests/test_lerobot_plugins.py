@@ -41,9 +41,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
@@ -206,9 +204,7 @@ def base_critic_dir(tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.policy.loading import load_policy
 

@@ -84,7 +84,6 @@ def test_saved_weights_equal_in_memory_model(tiny_policy, tiny_observation):
     import torch
 
     from qgf_core.policy.frozen import FrozenPolicy
-
     from qgf_core.policy.tiny import make_tiny_smolvla
 
     fresh = FrozenPolicy(*make_tiny_smolvla(seed=0), device="cpu")
@@ -128,7 +127,6 @@ def test_normalization_uses_the_policy_statistics_and_inverts():
     import torch
 
     from qgf_core.policy.frozen import FrozenPolicy
-
     from qgf_core.policy.tiny import make_tiny_smolvla
 
     stats = {

@@ -162,9 +162,7 @@ def _probe_with_critic(prober, tmp_path):
     import torch
 
     from qgf_core.critic.artifact import load_critic, save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import Prober, run_probe
 
@@ -192,9 +190,7 @@ def test_rescoring_reuses_the_outcomes_and_reproduces_the_same_critic(prober, tm
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import rescore_probe
 

@@ -216,9 +216,7 @@ def _tiny_critic(directory: Path, policy) -> Path:
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)

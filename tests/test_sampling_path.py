@@ -21,9 +21,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(1)

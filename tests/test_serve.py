@@ -33,9 +33,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
@@ -221,6 +219,34 @@ def test_visual_tokens_are_encoded_once_per_chunk(tiny_policy, critic_dir, tiny_
         hook.remove()
     assert out.diagnostics["guided"] and out.diagnostics["q_guided"] is not None
     assert len(calls) == len(tiny_policy.camera_keys)  # one encoding per camera, shared by policy and critic
+
+
+def test_a_guidance_error_reaches_the_client_and_the_log_and_serving_continues(tiny_policy, critic_dir, tiny_observation, tmp_path):
+    """lerobot's GetActions answers Empty() for any exception; qgf's answers INTERNAL with the error's sentence."""
+    from qgf_core.serve.client import RemoteChunkSource
+
+    running = serve(tiny_policy, tmp_path, critic=critic_dir)
+    critic = running.servicer.critic.critic  # the module inside TimedCritic
+    broken = {"on": True}
+    forward = critic.forward
+
+    def failing_forward(*args, **kwargs):
+        if broken["on"]:
+            raise RuntimeError("the critic broke")
+        return forward(*args, **kwargs)
+
+    critic.forward = failing_forward
+    try:
+        with RemoteChunkSource(running.address) as remote:
+            with pytest.raises(QGFError, match=r"chunk for observation #\d+ failed \(RuntimeError: the critic broke\)"):
+                remote.next_chunk(tiny_observation, TASK)
+            broken["on"] = False
+            out = remote.next_chunk(tiny_observation, TASK)  # still serving, guided again
+        assert out.actions.shape == (50, 8) and out.diagnostics["guided"]
+    finally:
+        running.stop()
+    errors = [r for r in log_lines(tmp_path / "serve.jsonl") if r["event"] == "chunk_error"]
+    assert len(errors) == 1 and "the critic broke" in errors[0]["error"]
 
 
 # --- bad input --------------------------------------------------------------------------------------

@@ -12,10 +12,6 @@ import typer
 from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt, guidance_options
 
 
-def default_condition(critic: str | None, guidance: "GuidanceConfig") -> str:
-    return guidance.condition_tag() if critic is not None else "baseline"
-
-
 if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
@@ -70,6 +66,7 @@ def command(
 
     from qgf_core.errors import QGFError
     from qgf_core.paths import raw_dir, resolve_critic
+    from qgf_core.rollouts.command import RecordRequest, default_condition, record
 
     console = Console(stderr=True)
     beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
@@ -77,13 +74,11 @@ def command(
     if server is not None and critic is not None:
         raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
     # With --server the server's critic decides the default condition (filled in once it has answered).
-    shown = condition or ("served" if server is not None else default_condition(critic, guidance))
+    shown = condition or ("served" if server is not None else default_condition(critic_dir, guidance.to_dict()))
     name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
     if resume and not root.exists():
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
-
-    from qgf_core.rollouts.command import RecordRequest, record
 
     remote_source = None
     if server is not None:
@@ -93,7 +88,7 @@ def command(
 
     request = RecordRequest(
         root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, guidance=guidance if critic_dir is not None else None,
-        condition=condition or (None if server is not None else default_condition(critic, guidance)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
+        condition=condition, distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
         workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source,

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, guidance_options
+from qgf_core.serve.configuration_serve import SERVED_POLICY, ServeConfig  # plain Python: the defaults below are its own
 
 if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
@@ -16,26 +16,26 @@ if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parame
 
 @guidance_options
 def command(
-    critic: CriticOpt = "latest",
+    critic: CriticOpt = ServeConfig.critic,
     no_critic: Annotated[bool, typer.Option("--no-critic", help="Serve the frozen policy unguided (the baseline), from the same server.")] = False,
     policy: Annotated[
         Optional[str],
         typer.Option("--policy", help="SmolVLA checkpoint directory or hub id (default: the policy recorded in the critic; with --no-critic, the shipped policy).", show_default=False),
     ] = None,
-    host: Annotated[str, typer.Option("--host", help="Address to bind. Loopback by default; anything else needs --allow-remote.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", help="TCP port (8080 is what lerobot's robot_client expects by default; 0: any free port).")] = 8080,
-    device: DeviceOpt = "auto",
+    host: Annotated[str, typer.Option("--host", help="Address to bind. Loopback by default; anything else needs --allow-remote.")] = ServeConfig.host,
+    port: Annotated[int, typer.Option("--port", help="TCP port (8080 is what lerobot's robot_client expects by default; 0: any free port).")] = ServeConfig.port,
+    device: DeviceOpt = ServeConfig.device,
     allow_remote: Annotated[
         bool, typer.Option("--allow-remote", help="Allow a non-loopback --host. The protocol has no authentication: trusted networks only.")
     ] = False,
-    log_every: Annotated[int, typer.Option("--log-every", help="Print a summary line (chunks/s, latency, Q) every N chunks; 0: only at the end.")] = 10,
+    log_every: Annotated[int, typer.Option("--log-every", help="Print a summary line (chunks/s, latency, Q) every N chunks; 0: only at the end.")] = ServeConfig.log_every,
     log_file: Annotated[
         Optional[Path], typer.Option("--log-file", help="Per-chunk JSONL log (default: data/serve/<time>-<critic>.jsonl).", show_default=False)
     ] = None,
     seed: Annotated[
         Optional[int], typer.Option("--seed", help="Seed of the sampler noise, reset for each client (default: fresh noise).", show_default=False)
     ] = None,
-    fps: Annotated[int, typer.Option("--fps", help="Robot control rate; spaces the timestamps of the returned actions.")] = 15,
+    fps: Annotated[int, typer.Option("--fps", help="Robot control rate; spaces the timestamps of the returned actions.")] = ServeConfig.fps,
     guidance: GuidanceConfig | None = None,
     data_dir: DataDirOpt = None,
 ) -> None:
@@ -54,8 +54,6 @@ def command(
 
     from rich.console import Console
     from rich.markup import escape
-
-    from qgf_core.serve import SERVED_POLICY, ServeConfig
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one line per message, even in a pipe
     beta = guidance.beta

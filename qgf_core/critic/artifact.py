@@ -1,56 +1,28 @@
-"""The deployed critic directory (docs/architecture.md, "A critic"): save, load, identify.
+"""The deployed critic directory (docs/architecture.md, "A critic"): save, load, identify, and the policy it runs with.
 
     model.safetensors   the K critic members as `members.<k>.*` (no value model, no target critic)
     config.json         architecture, dimensions, token form, policy, chunk file, selected epoch, ...
 
 `load_critic` returns a `ChunkCritic` (output (B,)) when K = 1 and a `CriticEnsemble` (output (B, K))
 when K > 1, in eval mode with requires_grad False on every parameter, and with the loaded config.json
-as the attribute `qgf_config` (a dict) and the directory as `qgf_dir`.
+as the attribute `qgf_config` (a dict) and the directory as `qgf_dir`. `policy_for_critic` is the one
+critic -> policy resolver (`qgf serve`, `export`, `record`, `probe`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
 from qgf_core import __version__
 from qgf_core.critic.configuration_critic import CriticConfig
 from qgf_core.errors import IncompatibleCritic, QGFError
-from qgf_core.files import read_versioned_json
+from qgf_core.files import file_sha256, read_versioned_json, write_bytes_atomic, write_text_atomic
 
 FORMAT, VERSION = "qgf-critic", 1
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        from qgf_core.files import publish
-
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    _atomic_write_bytes(Path(path), text.encode())
-
-
-def file_sha256(path: str | os.PathLike, block: int = 1 << 22) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(block):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def save_critic(
@@ -79,7 +51,7 @@ def save_critic(
     first: ChunkCritic = ensemble.members[0]
     tensors = {k: v.detach().cpu().contiguous() for k, v in ensemble.state_dict().items()}
     directory = Path(directory)
-    _atomic_write_bytes(directory / WEIGHTS, save(tensors))
+    write_bytes_atomic(directory / WEIGHTS, save(tensors))
     config = {
         "format": FORMAT,
         "version": VERSION,
@@ -100,7 +72,7 @@ def save_critic(
         "qgf_version": __version__,
         **(extra or {}),
     }
-    atomic_write_text(directory / CONFIG, json.dumps(config, indent=2) + "\n")
+    write_text_atomic(directory / CONFIG, json.dumps(config, indent=2) + "\n")
     return directory
 
 
@@ -180,3 +152,29 @@ def critic_identity(directory: str | os.PathLike) -> dict:
         "selected_epoch": config.get("selected_epoch"),
         "val_td_loss": config.get("val_td_loss"),
     }
+
+
+def policy_for_critic(policy: str | None, critic_dir: str | os.PathLike | None) -> str | None:
+    """The SmolVLA to run a critic with, as a `load_policy` spec: what serve, export, record and probe load.
+
+    `policy` (--policy) when given (`load_critic` then checks its fingerprint); with no critic, `policy` as
+    it is (None: the shipped base policy). Otherwise the checkpoint the critic records, when it is on this
+    machine; else None when the critic belongs to the shipped base policy (the shipped critic, or any critic
+    trained on it elsewhere: critics record no machine's path for it). Any other critic is refused in one
+    sentence asking for --policy.
+    """
+    if policy is not None or critic_dir is None:
+        return policy
+    ident = read_critic_config(critic_dir).get("policy") or {}
+    path = ident.get("path")
+    if path and Path(path).expanduser().exists():
+        return path
+    from qgf_core.policy.loading import fingerprint, shipped_policy_dir
+
+    shipped = shipped_policy_dir() / "model.safetensors"
+    if shipped.exists() and ident.get("fingerprint") == fingerprint(shipped):
+        return None
+    raise QGFError(
+        f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
+        "pass --policy with that checkpoint directory (its fingerprint is checked)."
+    )

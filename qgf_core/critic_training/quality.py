@@ -102,7 +102,6 @@ def action_spread(critic, chunk_file: Path, frames: np.ndarray, policy, n_chunks
     import torch
 
     from qgf_core.chunks.store import open_store
-
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
     generator = torch.Generator().manual_seed(seed)
@@ -235,7 +234,7 @@ def write_quality(critic_dir: str | os.PathLike, figures: dict) -> Path:
 def measure_and_save(critic_dir: str | os.PathLike, *, device: str = "cpu", console=None, policy=None, **kwargs) -> dict:
     """`critic_quality` + `write_quality`, loading the critic's own policy for the action-spread figure
     (left out, with a note, when that policy cannot be loaded here)."""
-    from qgf_core.critic.artifact import read_critic_config
+    from qgf_core.critic.artifact import policy_for_critic, read_critic_config
     from qgf_core.device import resolve_device
     from qgf_core.errors import QGFError
 
@@ -245,7 +244,7 @@ def measure_and_save(critic_dir: str | os.PathLike, *, device: str = "cpu", cons
         try:
             from qgf_core.policy.loading import load_policy
 
-            policy = load_policy(ident.get("path") or ident.get("name"), device=device)
+            policy = load_policy(policy_for_critic(None, critic_dir), device=device)
             if policy.identity.get("fingerprint") != ident.get("fingerprint"):
                 raise QGFError(f"the policy at {ident.get('path')} is not the one the critic was trained against")
         except QGFError as exc:

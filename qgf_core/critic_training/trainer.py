@@ -25,10 +25,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from qgf_core.critic.artifact import atomic_write_text, file_sha256, save_critic
+from qgf_core.critic.artifact import save_critic
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
 from qgf_core.errors import QGFError
-from qgf_core.files import write_bytes_atomic
+from qgf_core.files import file_sha256, write_bytes_atomic, write_text_atomic
 from qgf_core.paths import critic_is_finished as _is_finished
 
 STATE_FILE = "state.pt"
@@ -235,7 +235,7 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     writer.writerows(curves)
-    atomic_write_text(critic_dir / "curves.csv", text.getvalue())
+    write_text_atomic(critic_dir / "curves.csv", text.getvalue())
 
     import math
 

@@ -12,32 +12,16 @@ at the robot.
 
 from __future__ import annotations
 
-import json
 import shutil
 from copy import deepcopy
 from pathlib import Path
 
 from qgf_core import __version__
 from qgf_core.errors import QGFError
+from qgf_core.files import write_json_atomic
 from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 EXPORT_INFO = "qgf_export.json"
-
-
-def _policy_spec(policy: str | None, critic_dir: Path | None) -> str | None:
-    """--policy, else the policy recorded in the critic (when on this machine), else None (the shipped policy)."""
-    if policy is not None or critic_dir is None:
-        return policy
-    from qgf_core.critic.artifact import read_critic_config
-
-    ident = read_critic_config(critic_dir).get("policy") or {}
-    path = ident.get("path")
-    if not path or not Path(path).expanduser().exists():
-        raise QGFError(
-            f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
-            "pass --policy with that checkpoint directory (its fingerprint is checked)."
-        )
-    return path
 
 
 def write_policy_folder(
@@ -59,7 +43,7 @@ def write_policy_folder(
     copy: copy the SmolVLA and critic into the folder and name them relatively (a self-contained folder);
         otherwise the folder names them by absolute path (hub ids as given).
     """
-    from qgf_core.critic.artifact import critic_identity, load_critic
+    from qgf_core.critic.artifact import critic_identity, load_critic, policy_for_critic
     from qgf_core.device import resolve_device
     from qgf_core.lerobot_policy.configuration_qgf import QGFConfig
     from qgf_core.lerobot_policy.processor_qgf import make_qgf_pre_post_processors
@@ -73,7 +57,7 @@ def write_policy_folder(
     critic_dir = Path(critic) if critic is not None else None
     if critic_dir is not None and not critic_dir.is_dir():
         raise QGFError(f"Critic directory {critic_dir} does not exist; pass a directory written by `qgf train`.")
-    spec = _policy_spec(policy, critic_dir)
+    spec = policy_for_critic(policy, critic_dir)
     frozen = load_policy(spec, device="cpu")
     if critic_dir is not None:
         load_critic(critic_dir, policy=frozen.identity, token_form=frozen.token_form)  # refuses a mismatched critic now
@@ -117,5 +101,5 @@ def write_policy_folder(
         "critic": critic_identity(critic_dir) if critic_dir is not None else None,
         "guidance": config.guidance.to_dict() if critic_dir is not None else None,
     }
-    (out / EXPORT_INFO).write_text(json.dumps(info, indent=2) + "\n")
+    write_json_atomic(out / EXPORT_INFO, info)
     return out

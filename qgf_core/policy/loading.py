@@ -9,13 +9,13 @@ one sentence saying so.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import json
 import re
 from pathlib import Path
 
 from qgf_core.errors import QGFError
+from qgf_core.files import file_sha256
 from qgf_core.policy.tiny import TINY_VLM_DIRNAME, packaged_tiny_vlm_dir
 
 MODEL_FILE = "model.safetensors"
@@ -29,11 +29,7 @@ def shipped_policy_dir() -> Path:
 
 def fingerprint(model_file: str | Path) -> str:
     """First 16 hex digits of the sha256 of a model.safetensors."""
-    h = hashlib.sha256()
-    with open(model_file, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
+    return file_sha256(model_file)[:16]
 
 
 def policy_identity(path: str | Path, name: str | None = None) -> dict:

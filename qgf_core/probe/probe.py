@@ -175,9 +175,10 @@ class Prober:
         self.config, self.setup = config, setup
         device = resolve_device(config.device)
         if policy is None:
+            from qgf_core.critic.artifact import policy_for_critic
             from qgf_core.policy.loading import load_policy
 
-            policy = load_policy(config.policy, device=device)
+            policy = load_policy(policy_for_critic(config.policy, config.critic), device=device)
         self.policy = policy
         if critic is None and config.critic is not None:
             from qgf_core.critic.artifact import load_critic
@@ -477,12 +478,14 @@ def _probe_in_worker(spec: dict) -> dict:
 
 def identities(config: ProbeConfig) -> tuple[dict, dict | None]:
     """(policy identity, critic identity or None) without loading the models."""
+    from qgf_core.critic.artifact import policy_for_critic
     from qgf_core.policy.loading import policy_identity, shipped_policy_dir
 
-    if config.policy is None:
+    spec = policy_for_critic(config.policy, config.critic)
+    if spec is None:
         policy_id = policy_identity(shipped_policy_dir(), name="qgf-base-policy")
-    elif Path(config.policy).expanduser().is_dir():
-        policy_id = policy_identity(Path(config.policy).expanduser())
+    elif Path(spec).expanduser().is_dir():
+        policy_id = policy_identity(Path(spec).expanduser())
     else:
         policy_id = None  # a hub id: known once loaded
     critic_id = None

@@ -10,6 +10,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
+from qgf_core.critic.artifact import policy_for_critic
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
 from qgf_core.rollouts.parallel import record_parallel
@@ -145,7 +146,7 @@ def _chunk_source(request: RecordRequest, seed: int):
     from qgf_core.policy.loading import load_policy
 
     device = resolve_device(request.device)
-    policy = load_policy(request.policy, device=device)
+    policy = load_policy(policy_for_critic(request.policy, request.critic_dir), device=device)
     critic, guidance, critic_id = _load_critic(request, policy, device)
     from qgf_core.rollouts.sources import LocalPolicySource
 
@@ -217,7 +218,6 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
         return embodiment, features, robot.name
 
     from qgf_core.sim.configuration_sim import SimConfig
-
     from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=request.image_size, distractor=request.distractor, timeout_s=request.timeout_s))
@@ -227,8 +227,9 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
     return SimEmbodiment(env), features, "qgf_sim"
 
 
-def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> str:
-    """baseline without a critic; else the guidance's own tag (a served critic's guidance included)."""
+def default_condition(critic_id, guidance: dict | None, beta: float | None = None) -> str:
+    """baseline without a critic; else the guidance's own tag (a served critic's guidance included).
+    The CLI names a new dataset with it too (`qgf record` without --condition)."""
     if critic_id is None:
         return "baseline"
     if guidance:
@@ -240,6 +241,7 @@ def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> 
         except (QGFError, TypeError, ValueError):
             pass
     return f"qgf-beta{beta:g}"
+
 
 def record(request: RecordRequest, console=None) -> SessionProgress:
     """`qgf record`: set up source, embodiment, dataset and session; record with a progress bar."""
@@ -265,13 +267,13 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     embodiment, features, robot_type = _embodiment(request, request.video)
     run_episodes = None  # the serial loop of recorder.record_session, or the worker pool of parallel.py
     if parallel:
-        factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
+        factory = SimEpisodeFactory(policy=policy_for_critic(request.policy, request.critic_dir), critic_dir=request.critic_dir, guidance=guidance, device=request.device,
                                     seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
                                     distractor=request.distractor, timeout_s=request.timeout_s)
         run_episodes = functools.partial(record_parallel, factory=factory)
     beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
-    condition = request.condition or _default_condition(critic_id, guidance, beta)
+    condition = request.condition or default_condition(critic_id, guidance, beta)
     try:
         recorded = [k.removeprefix("observation.images.") for k in features if k.startswith("observation.images.")]
         if policy_cameras is not None:

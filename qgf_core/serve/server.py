@@ -24,10 +24,11 @@ this side only:
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
-import math
-import sys
+import pickle  # nosec - lerobot's protocol: the server pickles the actions it sends (it never unpickles plainly)
+import queue
 import threading
 import time
 from concurrent import futures
@@ -37,35 +38,14 @@ from typing import Callable
 
 import grpc
 import torch
+from lerobot.async_inference.configs import PolicyServerConfig
+from lerobot.async_inference.helpers import TimedAction, TimedObservation
+from lerobot.transport import services_pb2, services_pb2_grpc
+from lerobot.utils.feature_utils import build_dataset_frame
 
-
-def _import_policy_server():
-    """lerobot's PolicyServer, imported without the ./logs/policy_server_<time>.log its class body creates."""
-    from lerobot.async_inference import helpers
-
-    if "lerobot.async_inference.policy_server" not in sys.modules:
-        original = helpers.get_logger
-        helpers.get_logger = lambda name, log_to_file=True: original(name, log_to_file=False)
-        try:
-            import lerobot.async_inference.policy_server  # noqa: F401
-        finally:
-            helpers.get_logger = original
-    from lerobot.async_inference import policy_server
-
-    return policy_server
-
-
-_ps = _import_policy_server()
-PolicyServer = _ps.PolicyServer
-
-from lerobot.async_inference.configs import PolicyServerConfig  # noqa: E402
-from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation  # noqa: E402,F401
-from lerobot.transport import services_pb2, services_pb2_grpc  # noqa: E402
-from lerobot.utils.feature_utils import build_dataset_frame  # noqa: E402
-
-from qgf_core.errors import QGFError  # noqa: E402
-from qgf_core.serve.chunk_log import ChunkLog  # noqa: E402
-from qgf_core.serve.configuration_serve import (  # noqa: E402
+from qgf_core.errors import QGFError
+from qgf_core.serve.chunk_log import ChunkLog
+from qgf_core.serve.configuration_serve import (
     DEFAULT_PORT,
     MAX_OBSERVATION_BYTES,
     SERVED_METADATA,
@@ -74,8 +54,8 @@ from qgf_core.serve.configuration_serve import (  # noqa: E402
     check_bind_address,
     default_log_path,
 )
-from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads, short  # noqa: E402
-from qgf_core.serve.validation import check_instructions, check_observation, check_policy_config  # noqa: E402
+from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads, short
+from qgf_core.serve.validation import check_instructions, check_observation, check_policy_config
 
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # one gRPC message; lerobot streams observations in 2 MB chunks
 MAX_REFUSAL_CHARS = 600  # a refusal sentence, client text included (gRPC metadata holds 8 KB)
@@ -140,8 +120,12 @@ class TimedCritic:
         return None
 
 
-class QGFPolicyServer(PolicyServer):
-    """lerobot's PolicyServer with a preloaded frozen SmolVLA, QGF guidance, checks and a chunk log."""
+class QGFServing:
+    """What qgf adds to lerobot's PolicyServer: a preloaded frozen SmolVLA, QGF guidance, checks, a chunk log.
+
+    `servicer_class()` joins it with lerobot's `PolicyServer` (this class first in the MRO), so `super()`
+    below is lerobot's server; `start_server` builds one.
+    """
 
     prefix = "qgf_serve"
     logger = logging.getLogger("qgf.serve")  # lerobot's INFO line per observation would drown the summary
@@ -315,6 +299,31 @@ class QGFPolicyServer(PolicyServer):
         self._enqueue_observation(observation)
         return services_pb2.Empty()
 
+    def GetActions(self, request, context):  # noqa: N802
+        """lerobot's GetActions, except that a chunk that fails is reported, not swallowed.
+
+        The stock method answers `Empty()` for any exception, which the client cannot tell from "no
+        observation yet"; here an error in the policy or the guidance is logged with its traceback, written
+        to the chunk log, and answered with INTERNAL and one sentence, and the server keeps serving.
+        """
+        try:
+            observation = self.observation_queue.get(timeout=self.config.obs_queue_timeout)
+        except queue.Empty:  # no observation within obs_queue_timeout: the stock answer
+            return services_pb2.Empty()
+        with self._predicted_timesteps_lock:
+            self._predicted_timesteps.add(observation.get_timestep())
+        try:
+            chunk = self._predict_action_chunk(observation)
+        except Exception as exc:  # noqa: BLE001 - every failure is reported to the client and the log
+            message = short(
+                f"The chunk for observation #{observation.get_timestep()} failed ({type(exc).__name__}: {exc}); "
+                "the server keeps serving (see its log).", MAX_REFUSAL_CHARS,
+            )
+            self.logger.error(message, exc_info=True)
+            self.chunk_log.event("chunk_error", client=context.peer(), timestep=observation.get_timestep(), error=message)
+            context.abort(grpc.StatusCode.INTERNAL, message)  # raises
+        return services_pb2.Actions(data=pickle.dumps(chunk))  # nosec - what lerobot's client unpickles
+
     # ------------------------------------------------------------------ one chunk
 
     def _policy_observation(self, raw: dict) -> dict:
@@ -369,9 +378,34 @@ class QGFPolicyServer(PolicyServer):
 # ---------------------------------------------------------------------------------------------------
 
 
+@functools.cache
+def servicer_class() -> type:
+    """`QGFServing` on lerobot's `PolicyServer`, built on first use.
+
+    lerobot's policy_server module calls `helpers.get_logger("policy_server")` in its class body, which
+    reconfigures the root logger and opens ./logs/policy_server_<time>.log in the working directory. So
+    the module is imported here, when a server is built (not when qgf_core.serve.server is imported),
+    with that one call asked for no log file.
+    """
+    import sys
+
+    from lerobot.async_inference import helpers
+
+    if "lerobot.async_inference.policy_server" not in sys.modules:
+        original = helpers.get_logger
+        helpers.get_logger = lambda name, log_to_file=True: original(name, log_to_file=False)
+        try:
+            import lerobot.async_inference.policy_server  # noqa: F401
+        finally:
+            helpers.get_logger = original
+    from lerobot.async_inference.policy_server import PolicyServer
+
+    return type("QGFPolicyServer", (QGFServing, PolicyServer), {"__doc__": QGFServing.__doc__, "__module__": __name__})
+
+
 @dataclass
 class RunningServer:
-    servicer: QGFPolicyServer
+    servicer: QGFServing
     grpc_server: grpc.Server
     host: str
     port: int  # the bound port (the real one when 0 was asked for)
@@ -390,27 +424,6 @@ class RunningServer:
         self.servicer.chunk_log.close()
 
 
-def _policy_spec(config: ServeConfig, critic_dir: Path | None) -> str | None:
-    """--policy, else the policy recorded in the critic, else None (the shipped policy)."""
-    if config.policy is not None or critic_dir is None:
-        return config.policy
-    from qgf_core.critic.artifact import read_critic_config
-
-    ident = read_critic_config(critic_dir).get("policy") or {}
-    path = ident.get("path")
-    if not path or not Path(path).expanduser().exists():
-        from qgf_core.policy.loading import fingerprint, shipped_policy_dir
-
-        shipped = shipped_policy_dir() / "model.safetensors"
-        if shipped.exists() and ident.get("fingerprint") == fingerprint(shipped):
-            return None  # a critic of the shipped base policy (e.g. the shipped critic): load it from the package
-        raise QGFError(
-            f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
-            "pass --policy with that checkpoint directory (its fingerprint is checked)."
-        )
-    return path
-
-
 def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen=None) -> RunningServer:
     """Load policy and critic, bind, start serving in gRPC's threads; returns at once.
 
@@ -421,9 +434,10 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
     warning = check_bind_address(config.host, config.allow_remote)
     critic_dir = resolve_critic(config.critic, config.data_dir) if config.critic is not None else None
     if frozen is None:
+        from qgf_core.critic.artifact import policy_for_critic
         from qgf_core.policy.loading import load_policy
 
-        frozen = load_policy(_policy_spec(config, critic_dir), device=config.device)
+        frozen = load_policy(policy_for_critic(config.policy, critic_dir), device=config.device)
     critic = None
     if critic_dir is not None:
         from qgf_core.critic.artifact import load_critic
@@ -431,7 +445,7 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
         critic = load_critic(critic_dir, policy=frozen.identity, token_form=frozen.token_form, device=frozen.device)
     log_path = config.log_path or default_log_path(config.data_dir, critic_dir)
     chunk_log = ChunkLog(log_path, warn=say)  # a disk that fills while serving: one warning, serving goes on
-    servicer = QGFPolicyServer(
+    servicer = servicer_class()(
         frozen,
         critic,
         config.guidance if critic is not None else None,

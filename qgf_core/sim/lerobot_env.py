@@ -16,7 +16,6 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from qgf_core.sim import GYM_ID
-
 from qgf_core.sim.configuration_sim import TASK, SimConfig
 
 
