@@ -1,19 +1,25 @@
-"""`qgf train`: IQL over the chunk store, validation TD loss per epoch, keep the lowest, resumable.
+"""`qgf train`: IQL (or the Monte-Carlo target) over the chunk store, validated every round, the best round
+deployed, resumable.
 
-Read top to bottom: `train_critic` builds K independently seeded members (each its own critic, target
-critic, value model and optimizers), then per epoch trains every member for one pass over the training
-split, measures each member's validation TD loss, writes the deployed critic when the mean validation
-TD loss over members is the lowest so far, and saves the resumable state of the finished epoch.
+Read top to bottom, as CORL's iql.py reads: `train_critic` is three calls.
+  1. `setup_run`: the resume checks, the training and validation splits (`chunks.dataset.TransitionView`),
+     K independently seeded members (each its own critic, target critic, value model and optimizers),
+     the budget (`--steps` validated every `--eval-every`, or `--epochs` passes: one round per epoch),
+     and, when resuming, the members, curves and RNG state of the last finished round.
+  2. `train_round`: every member takes the round's optimizer steps (`iql.iql_step` or `iql.mc_step`),
+     then each member's validation TD loss and return loss are measured.
+  3. `select_and_save`: the round is kept when its validation loss (`iql.select_by`) is the lowest so far
+     (or always, with "last"), and the deployed critic is written then; curves and the resumable run state
+     are written after every round.
 
 Validation TD loss of a member = sum over *all* validation chunks of (Q(s,z,a) - y)^2, y = r + discount
-(1 - d) V(s', z'), with Q and V in eval mode at the end of the epoch, divided by the number of
+(1 - d) V(s', z'), with Q and V in eval mode at the end of the round, divided by the number of
 validation chunks (sums and counts are added over processes, so it does not depend on sharding).
 
 Devices: one `accelerate.Accelerator` places models and wraps them for DDP under `accelerate launch`;
 each process trains on its own shard of every epoch's permutation (batch size is per process); only
 the main process writes files. On a single CPU process it is plain PyTorch.
 """
-
 from __future__ import annotations
 
 import copy
@@ -24,6 +30,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 from qgf_core.critic.artifact import save_critic
 from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
@@ -265,32 +272,57 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     write_bytes_atomic(critic_dir / "curves.png", buffer.getvalue())
 
 
-def train_critic(
-    chunk_file: str | os.PathLike,
-    critic_dir: str | os.PathLike,
-    run_dir: str | os.PathLike,
-    critic_config: CriticConfig | None = None,
-    iql: IQLConfig | None = None,
-    *,
-    device: str = "auto",
-    resume: bool = False,
-    show_progress: bool = True,
-    console=None,
-) -> TrainResult:
-    """Train K critics on `chunk_file` (IQL, or Monte-Carlo returns with `iql.target="mc"`) and deploy the
-    round with the lowest validation loss (`iql.select_by`) to `critic_dir`; `iql.steps` sets the budget
-    in optimizer steps, otherwise `iql.epochs` passes."""
-    import torch
+@dataclass
+class TrainingRun:
+    """What one `qgf train` run holds from its setup to its last round (built by `setup_run`)."""
 
-    from qgf_core.chunks.dataset import ChunkDataset, TransitionView
-    from qgf_core.chunks.schema import TRAIN, VAL
-    from qgf_core.critic.modeling_critic import CriticEnsemble
-    from qgf_core.critic_training.iql import iql_step
-    from qgf_core.progress import progress
+    chunk_file: Path
+    critic_dir: Path
+    run_dir: Path
+    critic_config: CriticConfig
+    iql: IQLConfig
+    info: Any  # ChunkStoreInfo of the training split: dimensions, token form, policy
+    chunk_sha: str
+    train_set: Any  # TransitionView of the training split
+    val_loader: Any  # this process's shard of the validation split
+    accelerator: Any
+    members: list  # IQLMember per ensemble member (prepared by the accelerator)
+    step_fn: Callable  # iql.iql_step or iql.mc_step
+    steps_per_epoch: int
+    eval_every: int  # optimizer steps per round (a round ends with validation and, maybe, a saved critic)
+    total_steps: int
+    rounds: int
+    start_round: int = 0  # rounds already finished (resumed runs)
+    curves: list[dict] = field(default_factory=list)
+    best_epoch: int = 0  # the round of the deployed critic
+    best_loss: float = float("inf")
+    closers: list = field(default_factory=list)
 
-    chunk_file, critic_dir, run_dir = Path(chunk_file), Path(critic_dir), Path(run_dir)
-    critic_config, iql = critic_config or CriticConfig(), iql or IQLConfig()
+    @property
+    def main(self) -> bool:
+        return self.accelerator.is_main_process
 
+    @property
+    def rank_world(self) -> tuple[int, int]:
+        return self.accelerator.process_index, self.accelerator.num_processes
+
+    def close(self) -> None:
+        for dataset in self.closers:
+            dataset.close()
+
+
+@dataclass
+class RoundResult:
+    """One round's figures: its row of curves.csv, each member's validation TD loss, the training work."""
+
+    row: dict
+    td_losses: list[float]
+    examples: int  # training examples over all processes and members
+    train_seconds: float  # the optimizer steps' wall time (validation excluded)
+
+
+def _settings_to_resume(critic_dir: Path, run_dir: Path, critic_config: CriticConfig, iql: IQLConfig, resume: bool, console):
+    """(saved run state or None, critic config, IQL config): refuses what cannot be started or resumed."""
     saved = load_run_state(run_dir) if resume else None
     if resume and saved is None:
         if not critic_dir.exists() and not run_dir.exists():
@@ -308,6 +340,18 @@ def train_critic(
         epochs, steps = iql.epochs, iql.steps
         critic_config = CriticConfig.from_dict(saved["critic_config"])
         iql = IQLConfig.from_dict({**saved["iql_config"], "epochs": epochs, **({"steps": steps} if steps is not None else {})})
+    return saved, critic_config, iql
+
+
+def setup_run(chunk_file, critic_dir, run_dir, critic_config: CriticConfig, iql: IQLConfig, *, device: str, resume: bool, console) -> TrainingRun:
+    """Data, models, optimizers and the step budget of a run; a resumed run gets its members, curves and RNG back."""
+    import torch
+
+    from qgf_core.chunks.dataset import ChunkDataset, TransitionView
+    from qgf_core.chunks.schema import TRAIN, VAL
+    from qgf_core.critic_training.iql import iql_step, mc_step
+
+    saved, critic_config, iql = _settings_to_resume(critic_dir, run_dir, critic_config, iql, resume, console)
 
     train_set, val_set = ChunkDataset(chunk_file, TRAIN), ChunkDataset(chunk_file, VAL)
     info = train_set.info
@@ -320,11 +364,12 @@ def train_critic(
     chunk_sha = file_sha256(chunk_file)
     if saved is not None and saved["chunk_file_sha"] != chunk_sha:
         raise QGFError(f"{chunk_file} changed since run {run_dir.name!r} started (sha256 differs); start a new run with another --name.")
+    if iql.contrast_weight > 0 and not train_set.same_observation_groups():
+        raise QGFError(f"--contrast-weight needs chunks drawn from one observation with different outcomes, and {chunk_file} has none "
+                       "in its training split; record critic data with `qgf record --scene-repeats K`.")
 
     accelerator = make_accelerator(device)
     members = _build_members(critic_config, iql, info, accelerator)
-    curves: list[dict] = []
-    best_epoch, best_loss, start_round = 0, float("inf"), 0
     _prepare(members, accelerator)
     torch.manual_seed(iql.seed)  # dropout draws
     rank, world = accelerator.process_index, accelerator.num_processes
@@ -332,152 +377,195 @@ def train_critic(
     # The budget in optimizer steps per member, validated every `eval_every` steps ("rounds"); epoch mode is
     # the special case of one round per epoch. Curves, selection and resuming all count rounds.
     if iql.steps is not None:
-        eval_every = iql.eval_every or max(1, iql.steps // 20)
-        total_steps = iql.steps
+        eval_every, total_steps = iql.eval_every or max(1, iql.steps // 20), iql.steps
     else:
         eval_every, total_steps = steps_per_epoch, iql.epochs * steps_per_epoch
-    rounds = -(-total_steps // eval_every)
+    run = TrainingRun(
+        chunk_file=chunk_file, critic_dir=critic_dir, run_dir=run_dir, critic_config=critic_config, iql=iql, info=info,
+        chunk_sha=chunk_sha, train_set=train_set,
+        val_loader=_loader(val_set, list(range(rank, len(val_set), world)), max(iql.batch_size, 256), iql.num_workers),
+        accelerator=accelerator, members=members, step_fn=mc_step if iql.target == "mc" else iql_step,
+        steps_per_epoch=steps_per_epoch, eval_every=eval_every, total_steps=total_steps, rounds=-(-total_steps // eval_every),
+        closers=[train_set, val_set],
+    )
     if saved is not None:
         for m, state in zip(members, saved["members"], strict=True):
             _load_member_state(m, state)
-        curves, best_epoch, best_loss, start_round = saved["curves"], saved["best_epoch"], saved["best_val_td_loss"], saved["epoch"]
+        run.curves, run.best_epoch, run.best_loss, run.start_round = saved["curves"], saved["best_epoch"], saved["best_val_td_loss"], saved["epoch"]
         _set_rng_state(saved["rng"])
-        if start_round >= rounds:
+        if run.start_round >= run.rounds:
             what = "--steps" if iql.steps is not None else "--epochs"
             raise QGFError(f"Run {run_dir.name!r} has already finished its {total_steps} steps; pass a larger {what} to continue it.")
     for m in members:
         m.q.train(), m.v.train()
+    return run
 
-    from qgf_core.critic_training.iql import mc_step, scheduled_lr
 
-    step_fn = mc_step if iql.target == "mc" else iql_step
-    contrast = iql.contrast_weight > 0
-    if contrast and not train_set.same_observation_groups():
-        raise QGFError(f"--contrast-weight needs chunks drawn from one observation with different outcomes, and {chunk_file} has none "
-                       "in its training split; record critic data with `qgf record --scene-repeats K`.")
-    val_indices = list(range(rank, len(val_set), world))
-    val_loader = _loader(val_set, val_indices, max(iql.batch_size, 256), iql.num_workers)
-    main = accelerator.is_main_process
+def _member_batches(run: TrainingRun, k: int, first_step: int):
+    """Member k's batches from global step `first_step` on: its epoch permutations back to back."""
+    iql, (rank, world) = run.iql, run.rank_world
+    epoch, offset = first_step // run.steps_per_epoch + 1, first_step % run.steps_per_epoch
+    while True:
+        indices = epoch_order(len(run.train_set), iql.seed + k, epoch, rank, world)[offset * iql.batch_size:]
+        yield from _loader(run.train_set, indices, iql.batch_size, iql.num_workers)
+        epoch, offset = epoch + 1, 0
 
-    def batches(k: int, first_step: int):
-        """Member k's batches from global step `first_step` on: epoch permutations back to back."""
-        epoch, offset = first_step // steps_per_epoch + 1, first_step % steps_per_epoch
-        while True:
-            indices = epoch_order(len(train_set), iql.seed + k, epoch, rank, world)[offset * iql.batch_size:]
-            yield from _loader(train_set, indices, iql.batch_size, iql.num_workers)
-            epoch, offset = epoch + 1, 0
 
-    def member_tag(k: int) -> str:
-        return f" member {k + 1}/{iql.members}" if iql.members > 1 else ""
+def train_round(run: TrainingRun, rnd: int, on_step: Callable[[int, int, dict, float], None] | None = None) -> RoundResult:
+    """Round `rnd`: every member takes the round's optimizer steps, then every member is validated.
+    `on_step(k, step, stats, examples_per_s)` follows the steps (the progress bar)."""
+    import numpy as np
 
-    examples, train_seconds = 0, 0.0
-    unit = "round" if iql.steps is not None else "epoch"
-    with progress(console) as bar:
-        task = bar.add_task("train", total=max(total_steps - start_round * eval_every, 0) * iql.members, info="", visible=show_progress and main)
-        for rnd in range(start_round + 1, rounds + 1):
-            started = time.perf_counter()
-            first, last = (rnd - 1) * eval_every, min(rnd * eval_every, total_steps)
-            sums = {"q_loss": 0.0, "v_loss": 0.0, "q_mean": 0.0}
-            n_steps, round_examples = 0, 0
-            for k, member in enumerate(members):
-                stream = batches(k, first)
-                for step in range(first + 1, last + 1):
-                    batch = next(stream)
-                    lr = scheduled_lr(iql.lr, step - 1, total_steps, iql.lr_schedule)  # from the step, so a resumed run agrees
-                    for opt in (member.q_opt, member.v_opt):
-                        for group in opt.param_groups:
-                            group["lr"] = lr
-                    if contrast:  # seeded by (member, step): a resumed run draws the same pairs
-                        import numpy as np
+    from qgf_core.critic_training.iql import scheduled_lr
 
-                        pairs = _to(train_set.contrast_batch(np.random.default_rng([iql.seed + k, step]), iql.contrast_pairs), accelerator.device)
-                        stats = step_fn(member, _to(batch, accelerator.device), iql, pairs)
-                    else:
-                        stats = step_fn(member, _to(batch, accelerator.device), iql)
-                    for key in sums:
-                        sums[key] += stats[key]
-                    n_steps += 1
-                    round_examples += len(batch["reward"]) * world
-                    rate = round_examples / max(time.perf_counter() - started, 1e-9)
-                    bar.update(task, advance=1, info=f"{unit} {rnd}/{rounds}{member_tag(k)} step {step}/{total_steps} "
-                               f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s")
-            train_time = time.perf_counter() - started
-            td_losses = ([validation_td_loss(m, val_loader, iql.discount, accelerator) for m in members]
-                         if iql.target == "iql" else [float("nan")] * len(members))
-            return_losses = [validation_return_loss(m, val_loader, accelerator) for m in members]
-            td_loss, return_loss = sum(td_losses) / len(td_losses), sum(return_losses) / len(return_losses)
-            row = {
+    iql, device, world = run.iql, run.accelerator.device, run.rank_world[1]
+    started = time.perf_counter()
+    first, last = (rnd - 1) * run.eval_every, min(rnd * run.eval_every, run.total_steps)
+    sums = {"q_loss": 0.0, "v_loss": 0.0, "q_mean": 0.0}
+    n_steps, examples = 0, 0
+    for k, member in enumerate(run.members):
+        stream = _member_batches(run, k, first)
+        for step in range(first + 1, last + 1):
+            batch = next(stream)
+            lr = scheduled_lr(iql.lr, step - 1, run.total_steps, iql.lr_schedule)  # from the step, so a resumed run agrees
+            for opt in (member.q_opt, member.v_opt):
+                for group in opt.param_groups:
+                    group["lr"] = lr
+            if iql.contrast_weight > 0:  # seeded by (member, step): a resumed run draws the same pairs
+                pairs = _to(run.train_set.contrast_batch(np.random.default_rng([iql.seed + k, step]), iql.contrast_pairs), device)
+                stats = run.step_fn(member, _to(batch, device), iql, pairs)
+            else:
+                stats = run.step_fn(member, _to(batch, device), iql)
+            for key in sums:
+                sums[key] += stats[key]
+            n_steps += 1
+            examples += len(batch["reward"]) * world
+            if on_step is not None:
+                on_step(k, step, stats, examples / max(time.perf_counter() - started, 1e-9))
+    train_time = time.perf_counter() - started
+
+    td_losses = ([validation_td_loss(m, run.val_loader, iql.discount, run.accelerator) for m in run.members]
+                 if iql.target == "iql" else [float("nan")] * len(run.members))
+    return_losses = [validation_return_loss(m, run.val_loader, run.accelerator) for m in run.members]
+    row = {
+        "epoch": rnd,
+        "train_q_loss": sums["q_loss"] / n_steps,
+        "train_v_loss": sums["v_loss"] / n_steps,
+        "val_td_loss": sum(td_losses) / len(td_losses),
+        "step": last,
+        "val_return_loss": sum(return_losses) / len(return_losses),
+        "selected_by": iql.select_by,
+        "train_q_mean": sums["q_mean"] / n_steps,
+        "examples_per_s": examples / train_time,
+        "seconds": time.perf_counter() - started,
+    }
+    if len(run.members) > 1:
+        row.update({f"val_td_loss_{k}": loss for k, loss in enumerate(td_losses)})
+    return RoundResult(row=row, td_losses=td_losses, examples=examples, train_seconds=train_time)
+
+
+def select_and_save(run: TrainingRun, result: RoundResult) -> bool:
+    """Keep the round when it is the best so far (`iql.select_by`) and write the deployed critic then; write
+    the curves and the resumable run state after every round. Returns whether the round was kept."""
+    from qgf_core.critic.modeling_critic import CriticEnsemble
+
+    iql, row, td_losses = run.iql, result.row, result.td_losses
+    rnd = row["epoch"]
+    run.curves.append(row)
+    score = row["val_td_loss"] if iql.select_by == "td" else row["val_return_loss"]
+    # "last": a flat, noisy validation loss would pick a round by chance (and, with the contrast loss,
+    # often an early one that does not rank chunks yet); keep the end of the budget instead.
+    improved = score < run.best_loss or iql.select_by == "last"
+    if improved:
+        run.best_epoch, run.best_loss = rnd, score
+    if run.main:
+        info = run.info
+        if improved:
+            save_critic(
+                run.critic_dir,
+                CriticEnsemble([m.online_q() for m in run.members]),
+                state_dim=info.state_dim,
+                action_dim=info.action_dim,
+                chunk_size=info.chunk_size,
+                token_shape=info.token_shape,
+                token_form=info.token_form,
+                policy=info.policy,
+                chunk_file=str(run.chunk_file),
+                chunk_file_sha=run.chunk_sha,
+                selected_epoch=run.best_epoch,
+                val_td_loss=row["val_td_loss"],
+                train={**iql.to_dict(), "world_size": run.rank_world[1]},
+                extra={"val_td_loss_members": td_losses, "selected_step": row["step"], "val_return_loss": row["val_return_loss"],
+                       "selected_by": iql.select_by, "finished": False},
+            )
+        write_curves(run.critic_dir, run.curves, run.best_epoch)
+        _save_run_state(
+            run.run_dir,
+            {
                 "epoch": rnd,
-                "train_q_loss": sums["q_loss"] / n_steps,
-                "train_v_loss": sums["v_loss"] / n_steps,
-                "val_td_loss": td_loss,
-                "step": last,
-                "val_return_loss": return_loss,
-                "selected_by": iql.select_by,
-                "train_q_mean": sums["q_mean"] / n_steps,
-                "examples_per_s": round_examples / train_time,
-                "seconds": time.perf_counter() - started,
-            }
-            if len(members) > 1:
-                row.update({f"val_td_loss_{k}": loss for k, loss in enumerate(td_losses)})
-            curves.append(row)
-            examples, train_seconds = examples + round_examples, train_seconds + train_time
+                "members": [_member_state(m) for m in run.members],
+                "rng": _rng_state(),
+                "curves": run.curves,
+                "best_epoch": run.best_epoch,
+                "best_val_td_loss": run.best_loss,
+                "critic_config": run.critic_config.to_dict(),
+                "iql_config": iql.to_dict(),
+                "chunk_file": str(run.chunk_file),
+                "chunk_file_sha": run.chunk_sha,
+            },
+        )
+    run.accelerator.wait_for_everyone()
+    return improved
 
-            score = td_loss if iql.select_by == "td" else return_loss
-            # "last": a flat, noisy validation loss would pick a round by chance (and, with the contrast loss,
-            # often an early one that does not rank chunks yet); keep the end of the budget instead.
-            improved = score < best_loss or iql.select_by == "last"
-            if improved:
-                best_epoch, best_loss = rnd, score
-            if main:
-                if improved:
-                    save_critic(
-                        critic_dir,
-                        CriticEnsemble([m.online_q() for m in members]),
-                        state_dim=info.state_dim,
-                        action_dim=info.action_dim,
-                        chunk_size=info.chunk_size,
-                        token_shape=info.token_shape,
-                        token_form=info.token_form,
-                        policy=info.policy,
-                        chunk_file=str(chunk_file),
-                        chunk_file_sha=chunk_sha,
-                        selected_epoch=best_epoch,
-                        val_td_loss=td_loss,
-                        train={**iql.to_dict(), "world_size": world},
-                        extra={"val_td_loss_members": td_losses, "selected_step": last, "val_return_loss": return_loss,
-                               "selected_by": iql.select_by, "finished": False},
-                    )
-                write_curves(critic_dir, curves, best_epoch)
-                _save_run_state(
-                    run_dir,
-                    {
-                        "epoch": rnd,
-                        "members": [_member_state(m) for m in members],
-                        "rng": _rng_state(),
-                        "curves": curves,
-                        "best_epoch": best_epoch,
-                        "best_val_td_loss": best_loss,
-                        "critic_config": critic_config.to_dict(),
-                        "iql_config": iql.to_dict(),
-                        "chunk_file": str(chunk_file),
-                        "chunk_file_sha": chunk_sha,
-                    },
-                )
-            accelerator.wait_for_everyone()
-            if main and console is not None and show_progress:
+
+def train_critic(
+    chunk_file: str | os.PathLike,
+    critic_dir: str | os.PathLike,
+    run_dir: str | os.PathLike,
+    critic_config: CriticConfig | None = None,
+    iql: IQLConfig | None = None,
+    *,
+    device: str = "auto",
+    resume: bool = False,
+    show_progress: bool = True,
+    console=None,
+) -> TrainResult:
+    """Train K critics on `chunk_file` (IQL, or Monte-Carlo returns with `iql.target="mc"`) and deploy the
+    round with the lowest validation loss (`iql.select_by`) to `critic_dir`; `iql.steps` sets the budget
+    in optimizer steps, otherwise `iql.epochs` passes."""
+    from qgf_core.progress import progress
+
+    run = setup_run(Path(chunk_file), Path(critic_dir), Path(run_dir), critic_config or CriticConfig(), iql or IQLConfig(),
+                    device=device, resume=resume, console=console)
+    iql, show = run.iql, show_progress and run.main
+    unit = "round" if iql.steps is not None else "epoch"
+    examples, train_seconds = 0, 0.0
+    with progress(console) as bar:
+        task = bar.add_task("train", total=max(run.total_steps - run.start_round * run.eval_every, 0) * iql.members, info="", visible=show)
+        for rnd in range(run.start_round + 1, run.rounds + 1):
+
+            def on_step(k: int, step: int, stats: dict, rate: float, rnd: int = rnd) -> None:
+                member = f" member {k + 1}/{iql.members}" if iql.members > 1 else ""
+                bar.update(task, advance=1, info=f"{unit} {rnd}/{run.rounds}{member} step {step}/{run.total_steps} "
+                           f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s")
+
+            result = train_round(run, rnd, on_step)
+            examples, train_seconds = examples + result.examples, train_seconds + result.train_seconds
+            kept = select_and_save(run, result)
+            row = result.row
+            if show and console is not None:
                 console.print(
-                    f"{unit} {rnd} (step {last}): L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
-                    f"val TD {td_loss:.5f}  val return {return_loss:.5f}{'  (kept)' if improved else ''}  {row['examples_per_s']:.0f} ex/s"
+                    f"{unit} {rnd} (step {row['step']}): L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
+                    f"val TD {row['val_td_loss']:.5f}  val return {row['val_return_loss']:.5f}{'  (kept)' if kept else ''}  {row['examples_per_s']:.0f} ex/s"
                 )
-    train_set.close(), val_set.close()
-    if main:
-        mark_finished(critic_dir)
+    run.close()
+    if run.main:
+        mark_finished(run.critic_dir)
     return TrainResult(
-        critic_dir=critic_dir,
-        run_dir=run_dir,
-        selected_epoch=best_epoch,
-        val_td_loss=best_loss,
-        curves=curves,
+        critic_dir=run.critic_dir,
+        run_dir=run.run_dir,
+        selected_epoch=run.best_epoch,
+        val_td_loss=run.best_loss,
+        curves=run.curves,
         examples_per_s=examples / train_seconds if train_seconds else float("nan"),
     )
