@@ -65,10 +65,10 @@ def make_bench_recording(root: Path, episodes: int, length: int, hw: int, replan
     """Like tests/recording_factory.make_recording, with sim-like or simulator-rendered images."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from recording_factory import TASK, features
 
     from qgf_core.rollouts.labels import set_label
     from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
-    from recording_factory import TASK, features
 
     ds = LeRobotDataset.create(repo_id=f"local/{root.name}", root=root, fps=15, features=features((hw, hw)), use_videos=False)
     outcomes = []
@@ -104,7 +104,6 @@ def main() -> None:
     args = ap.parse_args()
 
     import h5py
-    import torch
 
     set_threads(args.threads)
     from qgf_core.chunks.align import align

@@ -162,8 +162,7 @@ def main() -> None:
 
     from qgf_core.policy.frozen import FrozenPolicy
     from qgf_core.policy.loading import load_policy
-    from qgf_core.policy.tiny import build_tiny_policy, make_smolvla
-    from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES
+    from qgf_core.policy.tiny import SMOLVLA_BASE_SIZES, build_tiny_policy, make_smolvla
 
     if not args.skip_tiny:
         with tempfile.TemporaryDirectory() as tmp:

@@ -88,11 +88,11 @@ def main() -> None:
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
-    from qgf_core.sim.configuration_sim import SimConfig
-    from qgf_core.sim.env import BottleToBoxEnv
     from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
     from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
+    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.env import BottleToBoxEnv
 
     work = Path(tempfile.mkdtemp(prefix="qgf-bench-record-"))
     policy, policy_name = load_policy_for_bench(args.policy, work)
@@ -120,7 +120,7 @@ def main() -> None:
         for i in range(args.episodes):
             for name in conditions:
                 config = RecordConfig(episodes=1, seed=args.seed,  # episode i gets seed + i in both conditions
-                                     
+
                                       replan_every=args.replan_every, timeout_s=args.timeout_s)
                 wall0, cpu0 = time.perf_counter(), time.process_time()
                 figures = record_session(embodiment, timed[name], writers[name], sessions[name], config)

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from _common import environment, parser, set_threads, write_result
+
 TASK = "put the water bottle into the box"
 
 

@@ -23,13 +23,13 @@ PAPER_TRAIN_CHUNKS = 7970
 
 def measure(token_shape, steps: int, warmup: int, device: str, workdir: Path) -> dict:
     import torch
-
     from chunk_store_factory import make_chunk_store
+
     from qgf_core.chunks.dataset import ChunkDataset
     from qgf_core.chunks.schema import TRAIN
     from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-    from qgf_core.critic_training.trainer import _build_members, _loader, _prepare, _to, make_accelerator
     from qgf_core.critic_training.iql import iql_step
+    from qgf_core.critic_training.trainer import _build_members, _loader, _prepare, _to, make_accelerator
 
     store = make_chunk_store(
         workdir / f"bench-{token_shape[0]}x{token_shape[1]}.h5",

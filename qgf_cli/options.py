@@ -77,7 +77,6 @@ def guidance_options(func):
     """Add the guidance option group to a typer command whose function takes `guidance: GuidanceConfig`."""
     import functools
     import inspect
-
     import typing
 
     sig = inspect.signature(func)

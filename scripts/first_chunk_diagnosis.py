@@ -163,10 +163,10 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5, help="classifier seeds per training-set size")
     args = ap.parse_args()
 
+    from qgf_core.chunks.store import open_store
     from qgf_core.policy.loading import load_policy
     from qgf_core.probe.configuration_probe import ProbeConfig
     from qgf_core.probe.probe import Prober, plan_states, read_probe_result
-    from qgf_core.chunks.store import open_store
 
     truth = read_probe_result(args.truth)
     open_store(args.chunks).close()  # a bad store fails now, not after the truth chunks

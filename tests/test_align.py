@@ -10,10 +10,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from recording_factory import ACTION_MEAN, ACTION_STD, STATE_MEAN, STATE_STD, make_recording, stats_policy_dir, wrist_value
 
 from qgf_core.chunks.schema import TRAIN, VAL
 from qgf_core.errors import QGFError, SchemaMismatch
-from recording_factory import ACTION_MEAN, ACTION_STD, STATE_MEAN, STATE_STD, make_recording, stats_policy_dir, wrist_value
 
 # (length, outcome) per episode; replan 25 makes consecutive chunks overlap (chunk size 50).
 EPISODES = [(120, "success"), (80, "failure"), (100, "timeout"), (60, "success")]
@@ -249,7 +249,7 @@ def test_cli_error_is_one_red_line(tmp_path):
     bad.write_bytes(b"garbage")
     result = subprocess.run([sys.executable, "-m", "qgf_cli", "extract", str(bad)], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
-    lines = [l for l in result.stderr.strip().splitlines() if l.strip()]
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
     assert "Traceback" not in result.stderr and lines[0].startswith("Error:") and "bad.h5" in result.stderr
 
 

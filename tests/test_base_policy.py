@@ -9,8 +9,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import qgf_core
 
 SHIPPED = Path(qgf_core.__file__).parent / "assets" / "base_policy"

@@ -49,5 +49,5 @@ def test_known_error_is_one_line_and_exit_code_2(tmp_path):
     result = run("label", str(tmp_path / "no-such-dataset"), "--list")
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
-    lines = [l for l in result.stderr.strip().splitlines() if l.strip()]
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
     assert lines and "Error:" in lines[0] and "no-such-dataset" in result.stderr

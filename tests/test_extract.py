@@ -8,9 +8,9 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from recording_factory import make_recording, stats_policy_dir
 
 from qgf_core.errors import QGFError
-from recording_factory import make_recording, stats_policy_dir
 
 EPISODES = [(60, "success"), (40, "failure"), (50, "timeout")]  # replan 10 -> 6 + 4 + 5 = 15 frames
 
@@ -112,7 +112,7 @@ def test_another_policy_is_refused(store_path, policy):
     extract(store_path, policy, batch_size=8, max_frames=8)
     # Tokens made by one policy are never topped up by another, even if the store were relabelled.
     with h5py.File(store_path, "r+") as f:
-        f.attrs["policy"] = f"{{\"name\": \"other-smolvla\", \"fingerprint\": \"fedcba9876543210\"}}"
+        f.attrs["policy"] = "{\"name\": \"other-smolvla\", \"fingerprint\": \"fedcba9876543210\"}"
     with pytest.raises(QGFError, match="already holds tokens from policy"):
         extract(store_path, other)
 

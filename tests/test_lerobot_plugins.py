@@ -172,9 +172,8 @@ def test_guided_folder_runs_the_guided_sampler(tiny_policy, tiny_policy_dir, cri
 
 
 def test_export_writes_a_folder_lerobot_parses(tiny_policy_dir, critic_dir, tmp_path):
-    from lerobot.configs.policies import PreTrainedConfig
-
     import lerobot_policy_qgf  # noqa: F401
+    from lerobot.configs.policies import PreTrainedConfig
 
     folder = tmp_path / "copied"
     result, out = _run([BIN / "qgf", "export", folder, "--critic", critic_dir, "--policy", tiny_policy_dir, "--beta", "4",

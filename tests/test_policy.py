@@ -160,8 +160,7 @@ def test_bad_observations_get_one_sentence(tiny_policy, tiny_observation):
 
 
 def test_missing_path_unknown_hub_id_and_no_shipped_policy(tmp_path):
-    from qgf_core.policy.loading import load_policy
-    from qgf_core.policy.loading import shipped_policy_dir
+    from qgf_core.policy.loading import load_policy, shipped_policy_dir
 
     with pytest.raises(QGFError, match="does not exist") as e:
         load_policy(tmp_path / "no_such_policy", device="cpu")

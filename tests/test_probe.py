@@ -226,11 +226,11 @@ def test_probe_of_a_recorded_session_replays_it_exactly(prober, tmp_path):
     from qgf_core.probe.probe import Prober, plan_states, run_probe
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.session import Session, write_session
+    from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
     from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
-    from qgf_core.rollouts.session import Session, write_session
-    from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.sim.configuration_sim import SimConfig
     from qgf_core.sim.env import BottleToBoxEnv
 

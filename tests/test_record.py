@@ -263,9 +263,9 @@ def _robot_config(tmp_path: Path) -> Path:
 def test_sim_robot_path_asks_the_operator(tmp_path, tiny_policy_dir):
     """The lerobot-Robot path (config file, lerobot's factory, features, get_observation / send_action)
     with the simulator as the robot; the operator ends each episode and gives its outcome."""
+    from qgf_core.rollouts.command import RecordRequest, record
     from qgf_core.rollouts.dataset import open_dataset
     from qgf_core.rollouts.labels import read_labels
-    from qgf_core.rollouts.command import RecordRequest, record
     from qgf_core.rollouts.session import read_session
 
     asked = []

@@ -322,11 +322,11 @@ def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
     from qgf_core.rollouts.labels import set_label
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.session import read_session
+    from qgf_core.rollouts.sources import ChunkOutput
     from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
     from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
-    from qgf_core.rollouts.session import read_session
-    from qgf_core.rollouts.sources import ChunkOutput
     from qgf_core.sim.configuration_sim import SimConfig
     from qgf_core.sim.env import BottleToBoxEnv
     from qgf_core.sim.scene import HOME_QPOS

@@ -70,9 +70,12 @@ def test_served_and_in_process_chunks_are_the_same_call(tiny_policy, critic_dir,
         np.testing.assert_allclose(got.actions, want.actions, rtol=0, atol=1e-6)
         # One diagnostics schema: the local record's keys all arrive with the served chunk (plus timings).
         assert set(want.diagnostics) <= set(got.diagnostics)
+
+        def as_array(v):
+            return np.asarray([np.nan if x is None else x for x in (v if isinstance(v, list) else [v])], dtype=float)
+
         for key in ("q_unguided", "q_guided", "best_index", "grad_norm", "correction_norm"):
             a, b = got.diagnostics[key], want.diagnostics[key]
-            as_array = (lambda v: np.asarray([np.nan if x is None else x for x in (v if isinstance(v, list) else [v])], dtype=float))
             np.testing.assert_allclose(as_array(a), as_array(b), rtol=1e-5, atol=1e-7, err_msg=key)
     if guidance.best_of_n > 1:
         assert len(local[0].diagnostics["best_scores"]) == guidance.best_of_n

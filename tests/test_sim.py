@@ -186,8 +186,7 @@ def test_timeout_is_a_truncation_with_its_own_outcome():
 
 
 def test_expert_succeeds_on_a_few_seeds(env):
-    from qgf_core.sim.expert import ScriptedExpert
-    from qgf_core.sim.expert import run_expert_episode
+    from qgf_core.sim.expert import ScriptedExpert, run_expert_episode
 
     expert = ScriptedExpert(env)
     results = [run_expert_episode(env, seed, expert) for seed in (100, 101, 102)]

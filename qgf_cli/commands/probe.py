@@ -59,7 +59,8 @@ def command(
     from rich.console import Console
 
     from qgf_core.errors import QGFError
-    from qgf_core.paths import data_dir as data_root, raw_dir, resolve_critic
+    from qgf_core.paths import data_dir as data_root
+    from qgf_core.paths import raw_dir, resolve_critic
     from qgf_core.probe.configuration_probe import ProbeConfig
 
     console = Console(stderr=True)
@@ -83,9 +84,9 @@ def command(
         source = session_dir.name if session_dir is not None else f"seeds{seed}"
         out = data_root(data_dir) / "probes" / (f"{source}-n{chunks}k{rollouts}" + (f"-{critic_dir.name}" if critic_dir else "") + ".json")
 
-    from qgf_core.progress import progress
     from qgf_core.probe.format import table_renderables
     from qgf_core.probe.probe import plan_states, run_probe
+    from qgf_core.progress import progress
 
     plan_states(config)  # bad sessions fail here, before the progress bar
 

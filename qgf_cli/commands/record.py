@@ -11,7 +11,6 @@ import typer
 
 from qgf_cli.options import CriticOpt, DataDirOpt, DeviceOpt, PolicyOpt, guidance_options
 
-
 if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 

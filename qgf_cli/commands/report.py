@@ -40,18 +40,18 @@ def command(
     Example: [bold]qgf report data/raw/base data/raw/qgf --baseline baseline --format latex > table.tex[/bold]
     Example: [bold]qgf report --baseline best-of-64-rerank[/bold]   (every condition against re-ranking instead of the frozen policy)
     """
-    from qgf_core.report import FORMATS, collect_report, render
     from qgf_core.errors import QGFError
+    from qgf_core.report import FORMATS, collect_report, render
 
     if fmt not in FORMATS:
         raise QGFError(f"Unknown --format {fmt!r}; use one of: {', '.join(FORMATS)}.")
     report = collect_report(datasets or None, data_dir=data_dir, baseline=baseline, episodes=episodes)
     if fmt == "table":
+        import sys
+
         from rich.console import Console
 
         from qgf_core.report.format import table_renderables
-
-        import sys
 
         # A pipe gets 80 columns from rich by default, too narrow for ten columns.
         console = Console(width=None if sys.stdout.isatty() else 160)

@@ -56,8 +56,7 @@ def expert(
     from qgf_core.errors import QGFError
     from qgf_core.progress import progress
     from qgf_core.sim.env import BottleToBoxEnv
-    from qgf_core.sim.expert import ScriptedExpert
-    from qgf_core.sim.expert import run_expert_episode
+    from qgf_core.sim.expert import ScriptedExpert, run_expert_episode
 
     if episodes < 1:
         raise QGFError(f"--episodes {episodes} must be at least 1.")

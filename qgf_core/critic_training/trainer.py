@@ -110,8 +110,8 @@ def _to(batch: dict, device) -> dict:
 def _build_members(critic_config: CriticConfig, iql: IQLConfig, info, accelerator):
     import torch
 
-    from qgf_core.critic_training.iql import IQLMember
     from qgf_core.critic.modeling_critic import build_critic, build_value
+    from qgf_core.critic_training.iql import IQLMember
 
     members = []
     for k in range(iql.members):

@@ -9,7 +9,7 @@ imported inside the functions that need them.
 """
 
 from qgf_core.report.format import FORMATS, render
-from qgf_core.report.tally import ConditionTally, Comparison, EpisodeRef, Report, collect_report, parse_episode_filter
+from qgf_core.report.tally import Comparison, ConditionTally, EpisodeRef, Report, collect_report, parse_episode_filter
 
 __all__ = [
     "FORMATS",

@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from qgf_core.critic.artifact import policy_for_critic
 from qgf_core.errors import QGFError
@@ -20,6 +20,8 @@ from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # o
 from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
 from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
+if TYPE_CHECKING:
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 # Fields of a session that must agree when --resume appends to it (field, how to name it to the user).
 _RESUME_FIELDS = (
@@ -78,9 +80,6 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
     stored.episodes.sort(key=lambda e: e.episode_index)
     write_session(root, stored)
     return stored
-
-
-
 
 
 @dataclass

@@ -25,14 +25,13 @@ from typing import Any, Callable, Iterator, Protocol
 import numpy as np
 
 from qgf_core.errors import QGFError
-from qgf_core.rollouts.dataset import FPS, rollout_frame
 from qgf_core.files import write_json_atomic
+from qgf_core.rollouts.dataset import FPS, rollout_frame
 from qgf_core.rollouts.labels import set_label
 from qgf_core.rollouts.layout import GUIDANCE_FILE
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.rollouts.sources import ChunkOutput, ChunkSource
 from qgf_core.sim.configuration_sim import TASK
-
 
 
 @dataclass

@@ -44,7 +44,16 @@ from qgf_core.errors import QGFError
 from qgf_core.files import write_json_atomic
 from qgf_core.rollouts.labels import read_labels, write_labels
 from qgf_core.rollouts.layout import (
-    GUIDANCE_FILE, INFO, INFO_BACKUP, LABELS_FILE, RECORDING_ENTRIES, SESSION_FILE, STATS, TASKS, check_dataset_path, session_path,
+    GUIDANCE_FILE,
+    INFO,
+    INFO_BACKUP,
+    LABELS_FILE,
+    RECORDING_ENTRIES,
+    SESSION_FILE,
+    STATS,
+    TASKS,
+    check_dataset_path,
+    session_path,
 )
 from qgf_core.rollouts.session import EpisodeRecord, read_session, write_session
 
@@ -751,4 +760,3 @@ def open_recording(root: Path, *, resume: bool, episodes: int | None = None, say
         say(f"Resuming {root}: {have} finished episode(s) kept; --episodes {episodes} appends {episodes} more "
             f"(episodes {have}-{have + episodes - 1}), it is not a total.")
     return resume
-

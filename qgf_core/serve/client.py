@@ -22,6 +22,7 @@ import numpy as np
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.sources import ChunkOutput
 from qgf_core.serve.configuration_serve import SERVED_METADATA, SERVED_POLICY
+
 # Names under which the simulator's 8 state values travel (7 joints + gripper), like a lerobot robot's motors.
 from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
