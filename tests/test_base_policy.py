@@ -25,12 +25,26 @@ def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
     assert "/work/" not in text and "/tmp/" not in text and "/root/" not in text, "machine paths baked into the checkpoint"
 
 
-def test_package_data_ships_the_assets():
-    import tomllib
+def test_the_wheel_ships_every_asset(tmp_path):
+    """Build qgf's wheel (setuptools, as pip would, from a copy of the sources) and find every file under
+    qgf_core/assets in it: the base policy, the tiny VLM files and the shipped critic."""
+    import zipfile
 
-    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
-    globs = pyproject["tool"]["setuptools"]["package-data"]["qgf_core"]
-    assert any(g.startswith("assets/") for g in globs)
+    repo = Path(__file__).parents[1]
+    src = tmp_path / "src"
+    for name in ("qgf_core", "qgf_cli"):
+        shutil.copytree(repo / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(repo / name, src / name)
+    build = subprocess.run([sys.executable, "-c", f"from setuptools import build_meta; build_meta.build_wheel({str(tmp_path / 'dist')!r})"],
+                           cwd=src, capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stderr[-3000:]
+    (wheel,) = (tmp_path / "dist").glob("qgf-*.whl")
+    shipped = set(zipfile.ZipFile(wheel).namelist())
+    assets = Path(qgf_core.__file__).parent / "assets"
+    wanted = {f"qgf_core/assets/{p.relative_to(assets).as_posix()}" for p in assets.rglob("*") if p.is_file() and "__pycache__" not in p.parts}
+    assert wanted and {"qgf_core/assets/base_policy/model.safetensors", "qgf_core/assets/critic/model.safetensors"} <= wanted
+    assert wanted - shipped == set(), f"not in the wheel: {sorted(wanted - shipped)}"
 
 
 def test_loads_offline_from_a_copied_install_and_produces_a_chunk_for_a_sim_observation(tmp_path):

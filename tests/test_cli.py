@@ -8,17 +8,21 @@ import sys
 import pytest
 
 QGF = [sys.executable, "-m", "qgf_cli"]
-LIFECYCLE = ["record", "label", "align", "extract", "train", "serve", "report", "demo", "doctor", "sim"]
+# Every command the README and docs/architecture.md name, in the README's order.
+COMMANDS = ["record", "label", "align", "extract", "train", "serve", "export", "report", "probe", "critics", "demo", "doctor", "sim"]
 
 
 def run(*args: str, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([*QGF, *args], capture_output=True, text=True, timeout=120, **kw)
 
 
-def test_help_lists_every_command():
+def test_help_lists_every_command_and_no_other():
+    from qgf_cli.main import COMMANDS as REGISTERED
+
+    assert [name for name, _, _ in REGISTERED] == COMMANDS, "a command was added or removed: update COMMANDS here and the docs"
     result = run("--help")
     assert result.returncode == 0, result.stderr
-    for name in LIFECYCLE:
+    for name in COMMANDS:
         assert f" {name} " in result.stdout, f"`qgf --help` does not list {name}"
 
 
@@ -38,7 +42,7 @@ def test_help_does_not_import_torch_or_lerobot():
     assert heavy == [], f"`qgf --help` imports {heavy}; keep heavy imports inside the commands"
 
 
-@pytest.mark.parametrize("command", [c for c in LIFECYCLE if c != "sim"])
+@pytest.mark.parametrize("command", [c for c in COMMANDS if c != "sim"])
 def test_each_command_help_has_an_example(command):
     result = run(command, "--help")
     assert result.returncode == 0, result.stderr

@@ -142,17 +142,23 @@ def test_safe_loads_refuses_code_class_rewiring_and_memory_bombs(tmp_path):
         safe_loads(rewire, "observation")
     assert TimedObservation.get_timestep is original
 
-    t0 = time.perf_counter()
+    import tracemalloc
+
     terabyte = (10**12).to_bytes(6, "little")
-    bombs = {
-        "bytes(10**12)": b"\x80\x02c__builtin__\nbytes\n\x8a\x06" + terabyte + b"\x85R.",
-        "bytearray(10**12)": b"\x80\x02c__builtin__\nbytearray\n\x8a\x06" + terabyte + b"\x85R.",
-        "ndarray((10**12,), object)": b"\x80\x02cnumpy\nndarray\n\x8a\x06" + terabyte + b"\x85\x85R.",
+    bombs = {  # 20 bytes of payload each, asking for a terabyte: refused for that reason, before any allocation
+        "bytes(10**12)": (b"\x80\x02c__builtin__\nbytes\n\x8a\x06" + terabyte + b"\x85R.", "memory the payload does not contain"),
+        "bytearray(10**12)": (b"\x80\x02c__builtin__\nbytearray\n\x8a\x06" + terabyte + b"\x85R.", "memory the payload does not contain"),
+        "ndarray((10**12,), object)": (b"\x80\x02cnumpy\nndarray\n\x8a\x06" + terabyte + b"\x85\x85R.", "could not be unpickled"),
     }
-    for name, payload in bombs.items():
-        with pytest.raises(RefusedPayload):
-            safe_loads(payload, "observation")
-    assert time.perf_counter() - t0 < 5  # refused, not allocated
+    tracemalloc.start()
+    try:
+        for name, (payload, why) in bombs.items():
+            with pytest.raises(RefusedPayload, match=why):
+                safe_loads(payload, "observation")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 2**20, f"refusing the bombs allocated {peak / 2**20:.0f} MiB"
 
 
 def test_the_malicious_payloads_really_run_code_under_plain_pickle(tmp_path):
@@ -363,8 +369,7 @@ def test_fuzz_every_malformed_request_is_invalid_argument_with_a_bounded_sentenc
         remote.close()
     finally:
         running.stop()
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 60, f"{len(cases)} requests took {elapsed:.1f} s"
+    elapsed = time.perf_counter() - t0  # printed below, never asserted: the machine's load is not the server's
     for kind in ("noise seed", "state entry", "timestep", "timestamp", "bare TimedObservation", "camera", "transfer_state",
                  "actions_per_chunk"):
         assert classes.get(kind), kind

@@ -320,18 +320,40 @@ def test_latest_skips_unfinished_critics_and_an_early_kill_is_resumable(store, t
     assert result.selected_epoch == 1 and newest_critic(tmp_path).name == "early"
 
 
-def test_quality_figures_on_the_validation_episodes(store, tmp_path):
-    from qgf_core.critic_training.quality import critic_quality, write_quality
+def test_quality_figures_measure_what_they_name(store, tmp_path, monkeypatch):
+    """critic_quality's figures against ones computed here from the store, for critics whose Q is known:
+    the realized return (calibrated, ranked right), minus it (ranked backwards), and the episode's row."""
+    from qgf_core.critic_training import quality
 
     _train(store, tmp_path, name="q", epochs=1)
-    figures = critic_quality(tmp_path / "critics" / "q", store)
-    assert figures["val_chunks"] == len(ChunkDataset(store, VAL))
-    for key in ("auroc", "auroc_all", "q_terminal_failure", "q_reward", "q_mean", "return_mean"):
-        assert key in figures
-    assert 0.0 <= figures["auroc_all"] <= 1.0
-    write_quality(tmp_path / "critics" / "q", figures)
-    saved = json.loads((tmp_path / "critics" / "q" / "config.json").read_text())["quality"]
-    assert saved["val_chunks"] == figures["val_chunks"] and (tmp_path / "critics" / "q" / "quality.png").stat().st_size > 0
+    critic_dir = tmp_path / "critics" / "q"
+    with h5py.File(store, "r") as f:
+        rows = np.flatnonzero(f["chunks/split"][:] == VAL)
+        episode_of_chunk = f["chunks/episode"][:]
+        outcome_of_episode = np.asarray([o.decode() if isinstance(o, bytes) else o for o in f["episodes/outcome"][:]])
+        terminal, reward = f["chunks/terminal"][:][rows].astype(bool), f["chunks/reward"][:][rows]
+    episode = episode_of_chunk[rows]
+    success = outcome_of_episode[episode] == "success"
+    assert success.any() and (~success).any() and (terminal & (reward == 0)).any() and (reward > 0).any()
+
+    def with_q(q_of_view):
+        monkeypatch.setattr(quality, "_q_values", lambda critic, view, device: np.asarray(q_of_view(view), dtype=np.float32))
+        return quality.critic_quality(critic_dir, store)
+
+    figures = with_q(lambda view: view.returns)
+    assert figures["val_chunks"] == len(rows) and figures["val_episodes"] == len(np.unique(episode))
+    assert figures["auroc_all"] == 1.0 and figures["auroc"] == 1.0 and figures["auroc_chunks_counted"] > 0
+    assert figures["q_return_mse"] == 0.0 and figures["q_mean"] == pytest.approx(figures["return_mean"])
+    assert figures["q_terminal_failure"] == 0.0 and figures["q_reward"] == pytest.approx(1.0)
+    assert with_q(lambda view: -view.returns)["auroc_all"] == 0.0
+
+    figures = with_q(lambda view: episode_of_chunk[view.dataset.rows])
+    assert figures["q_success"] == pytest.approx(episode[success].mean()) and figures["q_failure"] == pytest.approx(episode[~success].mean())
+
+    quality.write_quality(critic_dir, figures)
+    saved = json.loads((critic_dir / "config.json").read_text())["quality"]
+    assert saved["val_chunks"] == len(rows) and saved["q_success"] == pytest.approx(figures["q_success"])
+    assert (critic_dir / "quality.png").stat().st_size > 0
 
 
 def test_auroc_matches_its_definition():

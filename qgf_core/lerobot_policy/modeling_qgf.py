@@ -5,7 +5,7 @@ through `qgf_core.policy.loading.load_policy` (which resolves the checkpoint's r
 through `qgf_core.critic.artifact.load_critic(path, policy=frozen.identity)` (refused when it belongs to other
 weights). Sampling (`predict_action_chunk`): the SmolVLA's own preprocessor (tokenizer, normalizer),
 `FrozenPolicy.predict_chunk(batch, noise=..., guidance=..., critic=...)`, the SmolVLA's own
-postprocessor: the call `qgf serve` and `qgf record` make. `select_action` keeps a queue of
+postprocessor: the guided sampler that `qgf serve` and `qgf record` reach through `FrozenPolicy.sample_chunk`. `select_action` keeps a queue of
 `n_action_steps` actions per chunk, as SmolVLAPolicy does. With no critic, guidance disabled or
 beta = inf, the result is the frozen SmolVLA's, bit for bit on the same noise.
 """

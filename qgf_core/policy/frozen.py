@@ -1,9 +1,11 @@
 """`FrozenPolicy`: a loaded SmolVLA that is never trained, with chunks, visual tokens and guidance.
 
 Everything goes through lerobot's own code: the preprocessor (rename, batch, tokenizer, device,
-normalizer), `SmolVLAPolicy.predict_action_chunk` (the pinned sampler) and the postprocessor
-(unnormalizer). The visual tokens z of an observation are caught by a forward hook on the VLM's
-connector during that same pass, so they cost nothing extra.
+normalizer), lerobot's flow sampler with the QGF velocity (`predict_chunk` -> `guidance.modeling_guidance.
+guided_sample`) and the postprocessor (unnormalizer). The visual tokens z come from the sampler's own
+image encoding (one per chunk, shared by policy and critic). `sample_chunk` (observation in, actions out)
+is the call `qgf record` (`rollouts.sources.LocalPolicySource`) and `qgf serve` (`QGFServing._predict_locked`)
+make; lerobot's `QGFPolicy` and `qgf probe` call `predict_chunk` on batches they prepare themselves.
 """
 
 from __future__ import annotations
