@@ -317,27 +317,31 @@ def test_client_without_server_says_so():
 # --- the server process -----------------------------------------------------------------------------
 
 
+def _start_serve_process(args: list[str], cwd: Path, wait_s: float, **popen):
+    """`qgf serve ARGS` in a fresh process: (process, its address once it says "Listening on", stderr lines so far)."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "qgf_cli.main", "serve", *args], cwd=cwd, env=env, stderr=subprocess.PIPE, text=True, **popen)
+    lines, address = [], None
+    deadline = time.monotonic() + wait_s  # a bound on waiting, not an assertion about speed
+    while address is None and time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("Listening on "):
+            address = line.split()[2].rstrip(";")
+    return proc, address, lines
+
+
 # Each case starts a fresh `qgf serve` process (imports + policy load); SIGTERM runs with `-m slow`.
 @pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_serve_process_stops_cleanly_on_signal(sig, tiny_policy_dir, critic_dir, tiny_observation, tmp_path):
     from qgf_core.serve.client import RemoteChunkSource
 
     log = tmp_path / "serve.jsonl"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--critic", str(critic_dir),
-           "--port", "0", "--device", "cpu", "--log-file", str(log), "--log-every", "1"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO)}, stderr=subprocess.PIPE, text=True)
-    lines = []
+    proc, address, lines = _start_serve_process(["--policy", str(tiny_policy_dir), "--critic", str(critic_dir), "--port", "0", "--device", "cpu",
+                                                 "--log-file", str(log), "--log-every", "1"], tmp_path, wait_s=120)
     try:
-        address = None
-        deadline = time.monotonic() + 120
-        while address is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("Listening on "):
-                address = line.split()[2].rstrip(";")
         assert address, "".join(lines)
         with RemoteChunkSource(address) as remote:
             assert remote.next_chunk(tiny_observation, TASK).actions.shape == (50, 8)
@@ -450,21 +454,9 @@ def test_serve_process_keeps_serving_when_its_disk_fills(tiny_policy_dir, tiny_o
         resource.setrlimit(resource.RLIMIT_FSIZE, (2500, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 
     log = tmp_path / "serve.jsonl"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--no-critic", "--port", "0", "--device", "cpu",
-           "--log-file", str(log), "--log-every", "0"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True, preexec_fn=limit_file_size)
-    lines = []
+    proc, address, lines = _start_serve_process(["--policy", str(tiny_policy_dir), "--no-critic", "--port", "0", "--device", "cpu",
+                                                 "--log-file", str(log), "--log-every", "0"], tmp_path, wait_s=600, preexec_fn=limit_file_size)
     try:
-        address = None
-        deadline = time.monotonic() + 600
-        while address is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("Listening on "):
-                address = line.split()[2].rstrip(";")
         assert address, "".join(lines)
         with RemoteChunkSource(address) as remote:
             for _ in range(12):

@@ -33,8 +33,21 @@ SELECTIONS = ("td", "return", "last")
 LR_SCHEDULES = ("constant", "cosine")
 
 
+class _AsDict:
+    """to_dict / from_dict for the configuration dataclasses below (stored in config.json and the run state)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        """Fields this qgf knows; others (written by a newer qgf) are left out."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
 @dataclass
-class CriticConfig:
+class CriticConfig(_AsDict):
     """Architecture of the chunk critic Q(s, z, a) and of the value model V(s, z) (same family)."""
 
     arch: str = "transformer"  # "transformer" (the paper's) or "mlp" (state + per-token projected z + flat chunk)
@@ -54,17 +67,9 @@ class CriticConfig:
         if self.arch == "transformer" and self.dim_model % self.n_heads:
             raise QGFError(f"--heads {self.n_heads} does not divide --dim-model {self.dim_model}; pick a width that is a multiple of the heads.")
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "CriticConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
-
 
 @dataclass
-class IQLConfig:
+class IQLConfig(_AsDict):
     """Offline IQL training of one critic member (Kostrikov et al.; the paper's settings as defaults)."""
 
     expectile: float = 0.7  # tau of the expectile loss: w(delta) = expectile if delta > 0 else 1 - expectile
@@ -105,14 +110,6 @@ class IQLConfig:
             raise QGFError(f"--contrast-pairs must be at least 1 (got {self.contrast_pairs}).")
         if self.epochs < 1:
             raise QGFError(f"--epochs must be at least 1 (got {self.epochs}).")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "IQLConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
 
 
 PRESETS: dict[str, tuple[CriticConfig, IQLConfig]] = {

@@ -130,8 +130,8 @@ class _MLPEncoder(_ChunkEncoder):
         return self.head(self.body(torch.cat(parts, dim=1))).squeeze(-1)
 
 
-class ChunkCritic(_ChunkEncoder):
-    """Q(s, z, a): the action-chunk critic that guidance differentiates with respect to `actions`."""
+class _Q:
+    """Q(s, z, a) on top of an encoder (the class after this one in the bases)."""
 
     def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50):
         super().__init__(config, state_dim, token_shape, action_dim, chunk_size)
@@ -140,14 +140,30 @@ class ChunkCritic(_ChunkEncoder):
         return self._score(state, tokens, actions)
 
 
-class ValueModel(_ChunkEncoder):
-    """V(s, z): the same encoder without action tokens; used only during IQL training."""
+class _V:
+    """V(s, z) on top of an encoder built without action inputs."""
 
     def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int]):
         super().__init__(config, state_dim, token_shape, None, None)
 
     def forward(self, state: Tensor, tokens: Tensor) -> Tensor:
         return self._score(state, tokens, None)
+
+
+class ChunkCritic(_Q, _ChunkEncoder):
+    """Q(s, z, a): the action-chunk critic that guidance differentiates with respect to `actions`."""
+
+
+class ValueModel(_V, _ChunkEncoder):
+    """V(s, z): the same encoder without action tokens; used only during IQL training."""
+
+
+class MLPChunkCritic(_Q, _MLPEncoder):
+    """Q(s, z, a) as an MLP (arch="mlp"); same call signature as ChunkCritic."""
+
+
+class MLPValueModel(_V, _MLPEncoder):
+    """V(s, z) as an MLP (arch="mlp")."""
 
 
 class CriticEnsemble(nn.Module):
@@ -165,26 +181,6 @@ class CriticEnsemble(nn.Module):
 
     def forward(self, state: Tensor, tokens: Tensor, actions: Tensor) -> Tensor:
         return torch.stack([member(state, tokens, actions) for member in self.members], dim=-1)
-
-
-class MLPChunkCritic(_MLPEncoder):
-    """Q(s, z, a) as an MLP (arch="mlp"); same call signature as ChunkCritic."""
-
-    def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50):
-        super().__init__(config, state_dim, token_shape, action_dim, chunk_size)
-
-    def forward(self, state: Tensor, tokens: Tensor, actions: Tensor) -> Tensor:
-        return self._score(state, tokens, actions)
-
-
-class MLPValueModel(_MLPEncoder):
-    """V(s, z) as an MLP (arch="mlp")."""
-
-    def __init__(self, config: CriticConfig, state_dim: int, token_shape: tuple[int, int]):
-        super().__init__(config, state_dim, token_shape, None, None)
-
-    def forward(self, state: Tensor, tokens: Tensor) -> Tensor:
-        return self._score(state, tokens, None)
 
 
 def build_critic(config: CriticConfig, state_dim: int, token_shape: tuple[int, int], action_dim: int, chunk_size: int = 50) -> nn.Module:
