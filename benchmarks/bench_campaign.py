@@ -98,9 +98,8 @@ def main() -> None:
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_batched, record_session
     from qgf_core.rollouts.session import Session, write_session
     from qgf_core.rollouts.sources import LocalPolicySource
-    from qgf_core.sim.configuration_sim import SimConfig
+    from qgf_core.sim.configuration_sim import ACTION_NAMES, CAMERAS, STATE_NAMES, SimConfig
     from qgf_core.sim.env import BottleToBoxEnv
-    from qgf_core.sim.configuration_sim import ACTION_NAMES, CAMERAS, STATE_NAMES
 
     policy = load_policy(None, device="cpu")
     critic_dir = shipped_critic_dir()

@@ -34,6 +34,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("serve", "serve", "command"),
     ("export", "export", "command"),
     ("report", "report", "command"),
+    ("pair", "pair", "command"),
     ("probe", "probe", "command"),
     ("critics", "critics", "command"),
     ("demo", "demo", "command"),

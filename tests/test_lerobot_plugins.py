@@ -41,9 +41,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
@@ -174,9 +172,8 @@ def test_guided_folder_runs_the_guided_sampler(tiny_policy, tiny_policy_dir, cri
 
 
 def test_export_writes_a_folder_lerobot_parses(tiny_policy_dir, critic_dir, tmp_path):
-    from lerobot.configs.policies import PreTrainedConfig
-
     import lerobot_policy_qgf  # noqa: F401
+    from lerobot.configs.policies import PreTrainedConfig
 
     folder = tmp_path / "copied"
     result, out = _run([BIN / "qgf", "export", folder, "--critic", critic_dir, "--policy", tiny_policy_dir, "--beta", "4",
@@ -206,9 +203,7 @@ def base_critic_dir(tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.policy.loading import load_policy
 

@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from chunk_store_factory import POLICY, make_chunk_store
+from chunk_store_factory import make_chunk_store
 from safetensors.torch import load_file
 
 from qgf_core.chunks.store import open_store

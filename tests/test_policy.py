@@ -84,7 +84,6 @@ def test_saved_weights_equal_in_memory_model(tiny_policy, tiny_observation):
     import torch
 
     from qgf_core.policy.frozen import FrozenPolicy
-
     from qgf_core.policy.tiny import make_tiny_smolvla
 
     fresh = FrozenPolicy(*make_tiny_smolvla(seed=0), device="cpu")
@@ -128,7 +127,6 @@ def test_normalization_uses_the_policy_statistics_and_inverts():
     import torch
 
     from qgf_core.policy.frozen import FrozenPolicy
-
     from qgf_core.policy.tiny import make_tiny_smolvla
 
     stats = {
@@ -162,8 +160,7 @@ def test_bad_observations_get_one_sentence(tiny_policy, tiny_observation):
 
 
 def test_missing_path_unknown_hub_id_and_no_shipped_policy(tmp_path):
-    from qgf_core.policy.loading import load_policy
-    from qgf_core.policy.loading import shipped_policy_dir
+    from qgf_core.policy.loading import load_policy, shipped_policy_dir
 
     with pytest.raises(QGFError, match="does not exist") as e:
         load_policy(tmp_path / "no_such_policy", device="cpu")

@@ -162,9 +162,7 @@ def _probe_with_critic(prober, tmp_path):
     import torch
 
     from qgf_core.critic.artifact import load_critic, save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import Prober, run_probe
 
@@ -192,9 +190,7 @@ def test_rescoring_reuses_the_outcomes_and_reproduces_the_same_critic(prober, tm
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
     from qgf_core.probe.probe import rescore_probe
 
@@ -230,11 +226,11 @@ def test_probe_of_a_recorded_session_replays_it_exactly(prober, tmp_path):
     from qgf_core.probe.probe import Prober, plan_states, run_probe
     from qgf_core.rollouts.dataset import RolloutWriter, rollout_features
     from qgf_core.rollouts.recorder import RecordConfig, SimEmbodiment, record_session
+    from qgf_core.rollouts.session import Session, write_session
+    from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES
     from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
     from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
-    from qgf_core.rollouts.session import Session, write_session
-    from qgf_core.rollouts.sources import LocalPolicySource
     from qgf_core.sim.configuration_sim import SimConfig
     from qgf_core.sim.env import BottleToBoxEnv
 

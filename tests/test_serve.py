@@ -33,9 +33,7 @@ def critic_dir(tiny_policy, tmp_path_factory):
     import torch
 
     from qgf_core.critic.artifact import save_critic
-
     from qgf_core.critic.configuration_critic import CriticConfig
-
     from qgf_core.critic.modeling_critic import build_critic
 
     torch.manual_seed(0)
@@ -223,6 +221,34 @@ def test_visual_tokens_are_encoded_once_per_chunk(tiny_policy, critic_dir, tiny_
     assert len(calls) == len(tiny_policy.camera_keys)  # one encoding per camera, shared by policy and critic
 
 
+def test_a_guidance_error_reaches_the_client_and_the_log_and_serving_continues(tiny_policy, critic_dir, tiny_observation, tmp_path):
+    """lerobot's GetActions answers Empty() for any exception; qgf's answers INTERNAL with the error's sentence."""
+    from qgf_core.serve.client import RemoteChunkSource
+
+    running = serve(tiny_policy, tmp_path, critic=critic_dir)
+    critic = running.servicer.critic.critic  # the module inside TimedCritic
+    broken = {"on": True}
+    forward = critic.forward
+
+    def failing_forward(*args, **kwargs):
+        if broken["on"]:
+            raise RuntimeError("the critic broke")
+        return forward(*args, **kwargs)
+
+    critic.forward = failing_forward
+    try:
+        with RemoteChunkSource(running.address) as remote:
+            with pytest.raises(QGFError, match=r"chunk for observation #\d+ failed \(RuntimeError: the critic broke\)"):
+                remote.next_chunk(tiny_observation, TASK)
+            broken["on"] = False
+            out = remote.next_chunk(tiny_observation, TASK)  # still serving, guided again
+        assert out.actions.shape == (50, 8) and out.diagnostics["guided"]
+    finally:
+        running.stop()
+    errors = [r for r in log_lines(tmp_path / "serve.jsonl") if r["event"] == "chunk_error"]
+    assert len(errors) == 1 and "the critic broke" in errors[0]["error"]
+
+
 # --- bad input --------------------------------------------------------------------------------------
 
 
@@ -291,27 +317,31 @@ def test_client_without_server_says_so():
 # --- the server process -----------------------------------------------------------------------------
 
 
+def _start_serve_process(args: list[str], cwd: Path, wait_s: float, **popen):
+    """`qgf serve ARGS` in a fresh process: (process, its address once it says "Listening on", stderr lines so far)."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "qgf_cli.main", "serve", *args], cwd=cwd, env=env, stderr=subprocess.PIPE, text=True, **popen)
+    lines, address = [], None
+    deadline = time.monotonic() + wait_s  # a bound on waiting, not an assertion about speed
+    while address is None and time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("Listening on "):
+            address = line.split()[2].rstrip(";")
+    return proc, address, lines
+
+
 # Each case starts a fresh `qgf serve` process (imports + policy load); SIGTERM runs with `-m slow`.
 @pytest.mark.parametrize("sig", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_serve_process_stops_cleanly_on_signal(sig, tiny_policy_dir, critic_dir, tiny_observation, tmp_path):
     from qgf_core.serve.client import RemoteChunkSource
 
     log = tmp_path / "serve.jsonl"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--critic", str(critic_dir),
-           "--port", "0", "--device", "cpu", "--log-file", str(log), "--log-every", "1"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env={**env, "PYTHONPATH": str(REPO)}, stderr=subprocess.PIPE, text=True)
-    lines = []
+    proc, address, lines = _start_serve_process(["--policy", str(tiny_policy_dir), "--critic", str(critic_dir), "--port", "0", "--device", "cpu",
+                                                 "--log-file", str(log), "--log-every", "1"], tmp_path, wait_s=120)
     try:
-        address = None
-        deadline = time.monotonic() + 120
-        while address is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("Listening on "):
-                address = line.split()[2].rstrip(";")
         assert address, "".join(lines)
         with RemoteChunkSource(address) as remote:
             assert remote.next_chunk(tiny_observation, TASK).actions.shape == (50, 8)
@@ -424,21 +454,9 @@ def test_serve_process_keeps_serving_when_its_disk_fills(tiny_policy_dir, tiny_o
         resource.setrlimit(resource.RLIMIT_FSIZE, (2500, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 
     log = tmp_path / "serve.jsonl"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--no-critic", "--port", "0", "--device", "cpu",
-           "--log-file", str(log), "--log-every", "0"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True, preexec_fn=limit_file_size)
-    lines = []
+    proc, address, lines = _start_serve_process(["--policy", str(tiny_policy_dir), "--no-critic", "--port", "0", "--device", "cpu",
+                                                 "--log-file", str(log), "--log-every", "0"], tmp_path, wait_s=600, preexec_fn=limit_file_size)
     try:
-        address = None
-        deadline = time.monotonic() + 600
-        while address is None and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("Listening on "):
-                address = line.split()[2].rstrip(";")
         assert address, "".join(lines)
         with RemoteChunkSource(address) as remote:
             for _ in range(12):

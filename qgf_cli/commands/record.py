@@ -20,10 +20,6 @@ class FrameMode(str, Enum):
     decisions = "decisions"
 
 
-def default_condition(critic: str | None, guidance: "GuidanceConfig") -> str:
-    return guidance.condition_tag() if critic is not None else "baseline"
-
-
 if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parameter
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
@@ -82,6 +78,7 @@ def command(
 
     from qgf_core.errors import QGFError
     from qgf_core.paths import raw_dir, resolve_critic
+    from qgf_core.rollouts.command import RecordRequest, default_condition, record
 
     console = Console(stderr=True)
     critic_dir = resolve_critic(critic, data_dir, say=lambda text: console.print(f"[yellow]{text}[/yellow]"))
@@ -94,13 +91,11 @@ def command(
         console.print(f"Guided by critic {critic_dir.name} at beta {guidance.beta:g}: {why}.")
     beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
     # With --server the server's critic decides the default condition (filled in once it has answered).
-    shown = condition or ("served" if server is not None else default_condition(critic, guidance))
+    shown = condition or ("served" if server is not None else default_condition(critic_dir, guidance.to_dict()))
     name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
     if resume and not root.exists():
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
-
-    from qgf_core.rollouts.command import RecordRequest, record
 
     remote_source = None
     if server is not None:
@@ -110,7 +105,7 @@ def command(
 
     request = RecordRequest(
         root=root, episodes=episodes, policy=policy, critic_dir=critic_dir, guidance=guidance if critic_dir is not None else None,
-        condition=condition or (None if server is not None else default_condition(critic, guidance)), distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
+        condition=condition, distractor=distractor, seed=seed, timeout_s=timeout_s, replan_every=replan_every,
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
         workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source, frames=frames.value, batch=batch,

@@ -8,8 +8,9 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
+from qgf_core.critic.artifact import policy_for_critic
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
 from qgf_core.rollouts.parallel import record_parallel
@@ -19,6 +20,8 @@ from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # o
 from qgf_core.sim.configuration_sim import CAMERAS as SIM_CAMERAS
 from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
+if TYPE_CHECKING:
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
 # Fields of a session that must agree when --resume appends to it (field, how to name it to the user).
 _RESUME_FIELDS = (
@@ -79,9 +82,6 @@ def resume_session(root: Path, wanted: Session, seed: int | None) -> Session:
     stored.episodes.sort(key=lambda e: e.episode_index)
     write_session(root, stored)
     return stored
-
-
-
 
 
 @dataclass
@@ -149,7 +149,7 @@ def _chunk_source(request: RecordRequest, seed: int):
     from qgf_core.policy.loading import load_policy
 
     device = resolve_device(request.device)
-    policy = load_policy(request.policy, device=device)
+    policy = load_policy(policy_for_critic(request.policy, request.critic_dir), device=device)
     critic, guidance, critic_id = _load_critic(request, policy, device)
     from qgf_core.rollouts.sources import LocalPolicySource
 
@@ -226,7 +226,6 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
         return embodiment, features, robot.name
 
     from qgf_core.sim.configuration_sim import SimConfig
-
     from qgf_core.sim.env import BottleToBoxEnv
 
     env = BottleToBoxEnv(SimConfig(image_size=request.image_size, distractor=request.distractor, timeout_s=request.timeout_s))
@@ -236,8 +235,9 @@ def _embodiment(request: RecordRequest, use_videos: bool | None):
     return SimEmbodiment(env), features, "qgf_sim"
 
 
-def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> str:
-    """baseline without a critic; else the guidance's own tag (a served critic's guidance included)."""
+def default_condition(critic_id, guidance: dict | None, beta: float | None = None) -> str:
+    """baseline without a critic; else the guidance's own tag (a served critic's guidance included).
+    The CLI names a new dataset with it too (`qgf record` without --condition)."""
     if critic_id is None:
         return "baseline"
     if guidance:
@@ -249,6 +249,7 @@ def _default_condition(critic_id, guidance: dict | None, beta: float | None) -> 
         except (QGFError, TypeError, ValueError):
             pass
     return f"qgf-beta{beta:g}"
+
 
 def record(request: RecordRequest, console=None) -> SessionProgress:
     """`qgf record`: set up source, embodiment, dataset and session; record with a progress bar."""
@@ -277,7 +278,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     embodiment, features, robot_type = _embodiment(request, request.video)
     run_episodes = None  # the serial loop of recorder.record_session, or the worker pool of parallel.py
     if parallel:
-        factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
+        factory = SimEpisodeFactory(policy=policy_for_critic(request.policy, request.critic_dir), critic_dir=request.critic_dir, guidance=guidance, device=request.device,
                                     seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
                                     distractor=request.distractor, timeout_s=request.timeout_s)
         run_episodes = functools.partial(record_parallel, factory=factory)
@@ -286,7 +287,7 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                                          embodiment_factory=lambda: _embodiment(request, request.video)[0])
     beta = (guidance or {}).get("beta")
     beta = None if critic_id is None or beta is None else (float(beta) if beta != "inf" else float("inf"))
-    condition = request.condition or _default_condition(critic_id, guidance, beta)
+    condition = request.condition or default_condition(critic_id, guidance, beta)
     try:
         recorded = [k.removeprefix("observation.images.") for k in features if k.startswith("observation.images.")]
         if policy_cameras is not None:

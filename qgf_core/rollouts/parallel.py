@@ -12,9 +12,7 @@ import collections
 from typing import Callable
 
 from qgf_core.errors import QGFError
-from qgf_core.rollouts.recorder import (EpisodeResult, FrameBuffer, RecordConfig, episode_seed, noise_seed, run_episode,
-                                        run_episodes_batched)
-
+from qgf_core.rollouts.recorder import EpisodeResult, FrameBuffer, RecordConfig, episode_seed, noise_seed, run_episode, run_episodes_batched
 
 _WORKER: dict = {}
 
