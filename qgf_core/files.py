@@ -2,7 +2,10 @@
 
 Writes (sessions, labels, critics, plots, the chunk store): to a temp file `.<name>.<random>.tmp` beside
 the target, then `publish` (ordinary permissions under the umask, `os.replace`). Leftover temp files
-of a killed run are removed by the next write of the same target (`remove_stale_temps`).
+of a killed run are removed by the next write of the same target (`remove_stale_temps`). Only a
+missing target or a regular file is ever replaced: a device (`/dev/full`), a directory, a symbolic
+link or anything else there is refused with one sentence (`check_replaceable`), before the temp file
+is made and again just before the rename.
 
 Reads of qgf's own JSON files: `read_versioned_json` checks `format` and `version` and turns a
 missing, corrupt, foreign or newer file into one sentence that names it.
@@ -13,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -23,17 +27,56 @@ from qgf_core.errors import QGFError, SchemaMismatch
 STALE_AFTER_S = 60.0  # a temp file older than this, and not in use, is a killed run's leftover
 
 
-def temp_beside(path: str | os.PathLike) -> Path:
-    """A new empty temp file in `path`'s folder (created if needed), named `.<name>.<random>.tmp`."""
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"))
+
+
+def check_replaceable(path: str | os.PathLike) -> None:
+    """Refuse (QGFError) a target that exists and is not a regular file: `os.replace` would put our file
+    in place of a device node, a symbolic link or an empty directory (run as root: of /dev/full)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        st = os.lstat(path)
+    except (FileNotFoundError, NotADirectoryError):  # nothing there (temp_beside says why a folder cannot be made)
+        return
+    except OSError as exc:
+        raise QGFError(f"Cannot write {path}: {exc.strerror.lower()}; pick another path.") from None
+    if stat.S_ISREG(st.st_mode):
+        return
+    if stat.S_ISLNK(st.st_mode):
+        # Replacing the link would silently detach the data from where the link points.
+        raise QGFError(f"Refusing to write {path}: it is a symbolic link (to {os.readlink(path)}), and qgf only replaces regular "
+                       "files; name the file it points to, or remove the link.")
+    kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
+    raise QGFError(f"Refusing to write {path}: it is {kind}, and qgf only replaces regular files; name a file path instead.")
+
+
+def temp_beside(path: str | os.PathLike) -> Path:
+    """A new empty temp file in `path`'s folder (created if needed), named `.<name>.<random>.tmp`.
+
+    Refuses a target that is not a regular file, and a folder that cannot be written, with one sentence."""
+    path = Path(path)
+    check_replaceable(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # read-only file system, permission, full disk, a file where a folder should be
+        raise QGFError(f"Cannot create a file in {path.parent} to write {path.name} ({exc.strerror.lower()}); make that folder writable or pick another path.") from None
     os.close(fd)
     return Path(tmp)
 
 
 def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
-    """Rename a finished temp file into place with ordinary permissions (mkstemp makes it 0600)."""
+    """Rename a finished temp file into place with ordinary permissions (mkstemp makes it 0600).
+
+    Only onto nothing or a regular file (checked again here: the target may have changed since `temp_beside`);
+    on a refusal the temp file is removed."""
+    try:
+        check_replaceable(path)
+    except QGFError:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)

@@ -69,3 +69,68 @@ def test_versioned_json_reads_the_current_version(tmp_path):
     path = tmp_path / "x.json"
     write_json_atomic(path, {"format": "qgf-thing", "version": 2, "k": [1]})
     assert read_versioned_json(path, "qgf-thing", 2, fix="re-run it")["k"] == [1]
+
+
+def _not_regular_targets(tmp_path):
+    """(what, path) for each kind of target `publish` must never replace; a device node only where we may make one."""
+    import stat
+
+    targets = []
+    device = tmp_path / "full"
+    try:  # the same node as /dev/full (char 1, 7), made here so a failing test cannot replace the real one
+        os.mknod(device, 0o666 | stat.S_IFCHR, os.makedev(1, 7))
+        targets.append(("a character device", device))
+    except (PermissionError, OSError):
+        pass
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    targets.append(("a named pipe", fifo))
+    (tmp_path / "folder").mkdir()
+    targets.append(("a directory", tmp_path / "folder"))
+    elsewhere = tmp_path / "elsewhere.json"
+    elsewhere.write_text('{"theirs": 1}')
+    (tmp_path / "link.json").symlink_to(elsewhere)
+    targets.append(("a symbolic link", tmp_path / "link.json"))
+    (tmp_path / "dangling.json").symlink_to(tmp_path / "nowhere" / "x.json")
+    targets.append(("a symbolic link", tmp_path / "dangling.json"))
+    return targets
+
+
+def test_publish_replaces_only_regular_files_and_refuses_devices_dirs_links_in_one_sentence(tmp_path):
+    """Issue 29 item 1: `os.replace` onto /dev/full (as root) replaced the device node with our file."""
+    import stat
+
+    from qgf_core.files import publish, temp_beside, write_bytes_atomic
+
+    for kind, target in _not_regular_targets(tmp_path):
+        before = os.lstat(target)
+        for write in (lambda: write_json_atomic(target, {"a": 1}), lambda: write_bytes_atomic(target, b"x")):
+            with pytest.raises(QGFError, match=rf"^Refusing to write {target}: it is {kind}\b") as err:
+                write()
+            assert "\n" not in str(err.value) and str(err.value).endswith(".")
+        after = os.lstat(target)
+        assert (stat.S_IFMT(after.st_mode), after.st_ino) == (stat.S_IFMT(before.st_mode), before.st_ino), kind
+    assert (tmp_path / "elsewhere.json").read_text() == '{"theirs": 1}'
+    assert not list(tmp_path.glob(".*.tmp"))  # refused before any temp file was made
+
+    # A target that changed between the temp file and the rename is refused too, and the temp removed.
+    target = tmp_path / "later.json"
+    tmp = temp_beside(target)
+    target.mkdir()
+    with pytest.raises(QGFError, match="it is a directory"):
+        publish(tmp, target)
+    assert not tmp.exists() and target.is_dir()
+
+    regular = tmp_path / "ours.json"
+    regular.write_text("{}")
+    write_json_atomic(regular, {"b": 2})  # a regular file is still replaced
+    assert json.loads(regular.read_text()) == {"b": 2}
+
+
+def test_a_folder_that_cannot_be_written_is_one_sentence(tmp_path):
+    from qgf_core.files import write_json_atomic
+
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(QGFError, match=r"^Cannot create a file in .*afile to write x\.json \(.*\); make that folder writable or pick another path\.$") as err:
+        write_json_atomic(tmp_path / "afile" / "x.json", {})
+    assert "\n" not in str(err.value)
