@@ -438,3 +438,74 @@ def test_client_reads_a_qgf_reply_and_refuses_a_hostile_one(tmp_path):
     with pytest.raises(QGFError, match=r"Refused the reply: it refers to \S*open, .*nothing in it was run \(sent by the server at 127\.0\.0\.1:1\)\.$"):
         source.receive()
     assert not marker.exists()
+
+
+# --- numpy dtypes: only what numpy itself pickles (issue 29 item 2) --------------------------------
+
+
+class _ForgedDtype:
+    """Pickles as `numpy.dtype(spec)` followed by BUILD with `state` (what a hostile payload writes)."""
+
+    def __init__(self, spec, state):
+        self.spec, self.state = spec, state
+
+    def __reduce__(self):
+        return (np.dtype, (self.spec, False, True), self.state)
+
+
+class _ArrayOf:
+    """Pickles as a 4-element numpy array whose dtype is `dtype` (a `_ForgedDtype` or a real one)."""
+
+    def __init__(self, dtype, raw=b"\x01\x02\x03\x04"):
+        self.dtype, self.raw = dtype, raw
+
+    def __reduce__(self):
+        try:
+            from numpy._core.multiarray import _reconstruct
+        except ImportError:
+            from numpy.core.multiarray import _reconstruct
+        return (_reconstruct, (np.ndarray, (0,), b"b"), (1, (4,), self.dtype, False, self.raw))
+
+
+CANONICAL_U1 = (3, "|", None, None, None, -1, -1, 0)
+DTYPE_TRICKS = {
+    "NPY_ITEM_REFCOUNT flag on uint8": _ForgedDtype("u1", (3, "|", None, None, None, -1, -1, 1)),
+    "every flag on uint8": _ForgedDtype("u1", (3, "|", None, None, None, -1, -1, 0xFF)),
+    "another item size": _ForgedDtype("u1", (3, "|", None, None, None, 8, -1, 0)),
+    "another alignment": _ForgedDtype("u1", (3, "|", None, None, None, -1, 16, 0)),
+    "fields on a void": _ForgedDtype("V4", (3, "|", None, ("a",), {"a": (np.dtype("float32"), 0)}, 4, 1, 16)),
+    "a subarray": _ForgedDtype("V4", (3, "|", (np.dtype("u1"), (4,)), None, None, 4, 1, 0)),
+    "state version 4": _ForgedDtype("u1", (4, "|", None, None, None, -1, -1, 0)),
+    "a short state (old numpy form)": _ForgedDtype("u1", (3, "|", None, None, None)),
+    "a state that is not a tuple": _ForgedDtype("u1", {"flags": 1}),
+    "a structured spec": _ForgedDtype([("a", "u1"), ("b", "u1"), ("c", "u2")], CANONICAL_U1),
+    "a byte order numpy never writes": _ForgedDtype("u1", (3, "=", None, None, None, -1, -1, 0)),
+}
+
+
+@pytest.mark.parametrize("trick", sorted(DTYPE_TRICKS))
+def test_a_forged_numpy_dtype_state_is_refused(trick):
+    """Before issue 29 each of these was built; numpy then failed inside (get_clear_loop) or hung at exit."""
+    from lerobot.async_inference.helpers import TimedObservation
+
+    from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads
+
+    forged = DTYPE_TRICKS[trick]
+    for payload in (pickle.dumps(forged), pickle.dumps(_ArrayOf(forged)),
+                    pickle.dumps(TimedObservation(timestamp=1.0, timestep=0, observation={"body": _ArrayOf(forged)}, must_go=True))):
+        with pytest.raises(RefusedPayload, match=r"^Refused the observation: it (sets the state of|builds) a numpy .*; nothing in it was run\.$"):
+            safe_loads(payload, "observation")
+
+
+def test_canonical_dtypes_of_every_byte_order_still_round_trip():
+    from qgf_core.serve.safe_pickle import safe_loads
+
+    for dt in ("u1", "<f4", ">f4", ">i8", "<U3", ">U3", "b1", "c8", "S2", "V4", "O"):
+        value = np.zeros(3, dtype=dt)
+        for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
+            data = pickle.dumps(value, protocol=protocol)
+            back, plain = safe_loads(data, "observation"), pickle.loads(data)  # nosec - our own array
+            assert (back.dtype.str, back.dtype.flags) == (plain.dtype.str, plain.dtype.flags), (dt, protocol)
+            np.testing.assert_array_equal(back, plain)
+            assert safe_loads(pickle.dumps(np.dtype(dt), protocol=protocol)) == np.dtype(dt)
+    assert safe_loads(pickle.dumps(_ArrayOf(_ForgedDtype("u1", CANONICAL_U1)))).tolist() == [1, 2, 3, 4]

@@ -18,6 +18,11 @@ called or built:
 
 The payload may set attributes (pickle's BUILD) only on fresh instances of those data classes,
 never on a class, function or shared singleton, so it cannot rewire a class for later payloads.
+A numpy dtype is only ever what numpy itself pickles for a plain (non-structured) dtype: built from
+its type string, and its BUILD state must be exactly the canonical state numpy writes for that type
+in the given byte order. Anything else (flags such as NPY_ITEM_REFCOUNT on uint8, another item size
+or alignment, fields, a subarray, another state version) is refused: numpy trusts a dtype's state,
+and a forged one broke later array operations (internal errors, a hang at exit).
 Any refusal or unpickling failure is a `RefusedPayload` whose message is one sentence of bounded
 length; the server answers it with INVALID_ARGUMENT.
 """
@@ -104,6 +109,9 @@ def _allowed() -> dict[tuple[str, str], Any]:
         return multiarray._reconstruct(np.ndarray, shape, dtype)
 
     def dtype(obj, align=False, copy=True):
+        # Only the type strings numpy pickles (structured specs are lists/dicts: never in the protocol).
+        if not isinstance(obj, str) or len(obj) > 16:
+            raise RefusedPayload(f"it builds a numpy dtype from {short(type(obj).__name__, 80)} {short(obj, 80)}, not from a type string")
         # Always a new dtype object: the payload's BUILD must not rewrite numpy's shared float64 descriptor.
         return np.dtype(obj, bool(align), True)
 
@@ -169,6 +177,19 @@ def _buildable() -> tuple[type, ...]:
     return (TimedObservation, TimedAction, RemotePolicyConfig, np.ndarray, np.dtype, torch.Tensor, OrderedDict)
 
 
+def _check_dtype_state(dt, state) -> None:
+    """Refuse a dtype BUILD whose state is not numpy's own canonical state for that dtype (in the state's byte order)."""
+    if not isinstance(state, tuple) or len(state) != 8 or state[0] != 3 or state[1] not in ("<", ">", "|", "="):
+        raise RefusedPayload(f"it sets the state of a numpy {short(str(dt), 40)} dtype to {short(state, 120)}, which numpy never pickles")
+    canonical = dt.newbyteorder(state[1]) if state[1] in "<>" else dt
+    try:
+        same = state == canonical.__reduce__()[2]
+    except Exception:  # noqa: BLE001 - a state that cannot even be compared is not numpy's
+        same = False
+    if same is not True:
+        raise RefusedPayload(f"it sets the state of a numpy {short(str(dt), 40)} dtype to {short(state, 120)}, not numpy's own for that type")
+
+
 class RestrictedUnpickler(pickle._Unpickler):  # the pure-Python Unpickler, so that its BUILD can be checked too
     """`pickle.Unpickler` whose globals come only from `_allowed()` and whose BUILD touches only fresh data.
 
@@ -191,6 +212,10 @@ class RestrictedUnpickler(pickle._Unpickler):  # the pure-Python Unpickler, so t
         inst = self.stack[-2]  # [..., inst, state]
         if isinstance(inst, type) or not isinstance(inst, _buildable()):
             raise RefusedPayload(f"it sets attributes on a {short(type(inst).__name__, 80)}, which lerobot's protocol never does")
+        import numpy as np
+
+        if isinstance(inst, np.dtype):
+            _check_dtype_state(inst, self.stack[-1])
         pickle._Unpickler.load_build(self)
 
     dispatch[pickle.BUILD[0]] = load_build
