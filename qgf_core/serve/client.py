@@ -8,11 +8,19 @@ per state name, one image per camera) and announced with lerobot's `hw_to_datase
 
 The normalized chunk and the guidance diagnostics come back as extra attributes of the first
 `TimedAction` (`qgf_chunk`, `qgf_diagnostics`), which only a qgf server sets. Replies are unpickled
-through the server's own allow-list (`safe_pickle`), so a hostile server cannot run code here.
+through the server's own allow-list (`safe_pickle`), so a hostile server cannot run code here, and
+then checked as strictly as the server checks requests (`reply_problem`: a list of exactly
+actions_per_chunk TimedActions with consecutive timesteps from the observation's, finite timestamps,
+every action and the normalized chunk finite numbers of shape (action_dim,) and (actions_per_chunk,
+action_dim), diagnostics a small JSON-like dict with finite numbers); so is Ready's description of
+what is served. A bad reply is one sentence naming the server, and nothing from it is recorded (the
+recorder drops the episode in progress).
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 import pickle  # nosec - what we send; replies are read through safe_pickle's allow-list
 import time
 from typing import Any
@@ -27,6 +35,118 @@ from qgf_core.sim.configuration_sim import STATE_NAMES as SIM_STATE_NAMES
 
 IMAGES_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
+MAX_DIAGNOSTIC_ITEMS = 20_000  # numbers and strings in one chunk's diagnostics (best-of-64 series are ~1,000)
+Q_KEYS = ("q_unguided", "q_guided", "delta_q")
+
+
+def _array(value: Any) -> np.ndarray | None:
+    """A numeric numpy array of a numpy array or torch tensor; None for anything else."""
+    if hasattr(value, "detach") and type(value).__module__.startswith("torch"):
+        try:
+            value = value.detach().cpu().float().numpy()
+        except Exception:  # noqa: BLE001 - a tensor numpy cannot hold is not an action
+            return None
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "iuf":
+        return None
+    return value
+
+
+def _finite_number(value: Any) -> bool:
+    if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # an int beyond any float
+        return False
+
+
+def _diagnostics_problem(diagnostics: Any) -> str | None:
+    """None for a dict of JSON-like values (finite numbers, str, bool, None, lists, dicts) of bounded size."""
+    if diagnostics is None:
+        return None
+    if not isinstance(diagnostics, dict):
+        return f"its diagnostics are a {type(diagnostics).__name__}, not a dict"
+    for key in Q_KEYS:
+        if diagnostics.get(key) is not None and not _finite_number(diagnostics[key]):
+            return f"its diagnostics' {key} is {str(diagnostics[key])[:40]}, not a finite number"
+    todo, seen = [diagnostics], 0
+    while todo:
+        item = todo.pop()
+        seen += 1
+        if seen > MAX_DIAGNOSTIC_ITEMS:
+            return f"its diagnostics hold more than {MAX_DIAGNOSTIC_ITEMS} values"
+        if isinstance(item, dict):
+            if not all(isinstance(k, str) for k in item):
+                return "its diagnostics have keys that are not strings"
+            todo.extend(item.values())
+        elif isinstance(item, (list, tuple)):
+            todo.extend(item)
+        elif isinstance(item, np.ndarray) and item.dtype.kind in "iuf" and item.size <= MAX_DIAGNOSTIC_ITEMS:
+            if not np.isfinite(item).all():
+                return "its diagnostics hold a number that is not finite"
+        elif item is None or isinstance(item, (str, bool, np.bool_)):
+            continue
+        elif isinstance(item, numbers.Real):
+            if not _finite_number(item):
+                return "its diagnostics hold a number that is not finite"
+        else:
+            return f"its diagnostics hold a {type(item).__name__}"
+    return None
+
+
+def reply_problem(timed: Any, *, actions_per_chunk: int, action_dim: int | None, timestep: int) -> str | None:
+    """What is wrong with a GetActions reply to the observation sent at `timestep` (None: a good qgf chunk)."""
+    from lerobot.async_inference.helpers import TimedAction
+
+    if not isinstance(timed, list):
+        return f"it is a {type(timed).__name__}, not a list of lerobot TimedActions"
+    if len(timed) != actions_per_chunk:
+        return f"it holds {len(timed)} actions, not the {actions_per_chunk} asked for"
+    for i, action in enumerate(timed):
+        if type(action) is not TimedAction:
+            return f"entry {i} is a {type(action).__name__}, not a lerobot TimedAction"
+        step, stamp = getattr(action, "timestep", None), getattr(action, "timestamp", None)
+        if not isinstance(step, (int, np.integer)) or isinstance(step, (bool, np.bool_)) or int(step) != timestep + i:
+            return f"action {i} has timestep {str(step)[:40]}, not {timestep + i}"
+        if not _finite_number(stamp):
+            return f"action {i} has timestamp {str(stamp)[:40]}, not a finite number"
+        values = _array(getattr(action, "action", None))
+        if values is None:
+            return f"action {i} is a {type(getattr(action, 'action', None)).__name__}, not a numeric tensor"
+        action_dim = values.shape[0] if action_dim is None and values.ndim == 1 else action_dim
+        if values.shape != (action_dim,):
+            return f"action {i} has shape {tuple(values.shape)}, not ({action_dim},)"
+        if not np.isfinite(values).all():
+            return f"action {i} holds values that are not finite"
+    if not hasattr(timed[0], "qgf_chunk"):
+        return None  # not a qgf server: `next_chunk` says so
+    chunk = _array(timed[0].qgf_chunk)
+    if chunk is None:
+        return f"its normalized chunk is a {type(timed[0].qgf_chunk).__name__}, not a numeric array"
+    if chunk.shape != (actions_per_chunk, action_dim):
+        return f"its normalized chunk has shape {tuple(chunk.shape)}, not ({actions_per_chunk}, {action_dim})"
+    if not np.isfinite(chunk).all():
+        return "its normalized chunk holds values that are not finite"
+    return _diagnostics_problem(getattr(timed[0], "qgf_diagnostics", None))
+
+
+def served_problem(served: Any) -> str | None:
+    """What is wrong with Ready's `qgf-served` description (what the session will record as policy and critic)."""
+    if not isinstance(served, dict):
+        return f"it is a {type(served).__name__}, not a JSON object"
+    policy = served.get("policy")
+    if not isinstance(policy, dict) or not isinstance(policy.get("fingerprint"), str) or not policy["fingerprint"]:
+        return "its policy has no fingerprint"
+    for key in ("critic", "guidance"):
+        if served.get(key) is not None and not isinstance(served[key], dict):
+            return f"its {key} is a {type(served[key]).__name__}, not an object or null"
+    cameras = served.get("cameras")
+    if cameras is not None and (not isinstance(cameras, list) or not all(isinstance(c, str) for c in cameras)):
+        return "its cameras are not a list of names"
+    dim = served.get("action_dim")
+    if dim is not None and (not isinstance(dim, int) or isinstance(dim, bool) or not 1 <= dim <= 4096):
+        return f"its action_dim is {str(dim)[:40]}"
+    return None
 
 
 class RemoteChunkSource:
@@ -96,7 +216,14 @@ class RemoteChunkSource:
         _, call = self._rpc("Ready", self.stub.Ready.with_call, services_pb2.Empty())
         for key, value in call.trailing_metadata() or ():
             if key == SERVED_METADATA:
-                return json.loads(value)
+                try:
+                    served = json.loads(value)
+                except (ValueError, TypeError):
+                    served = None
+                problem = "it is not JSON" if served is None else served_problem(served)
+                if problem:
+                    raise QGFError(f"The server at {self.host_port} describes what it serves badly ({problem}); nothing was recorded from it.")
+                return served
         raise QGFError(f"The server at {self.host_port} answers lerobot's protocol but is not a qgf server; start it with `qgf serve`.")
 
     def _connect(self, raw: dict[str, Any]) -> None:
@@ -150,13 +277,17 @@ class RemoteChunkSource:
         if self._seed is not None:
             raw["qgf.noise_seed"] = self._seed
             self._seed = None
+        sent = self._timestep
         self.send(raw)
         timed = self.receive()
+        problem = reply_problem(timed, actions_per_chunk=self.actions_per_chunk, action_dim=self.served.get("action_dim"), timestep=sent)
+        if problem:
+            raise QGFError(f"The server at {self.host_port} sent a bad reply to observation #{sent} ({problem}); nothing from it was recorded.")
         self._timestep += len(timed)
-        if not timed or not hasattr(timed[0], "qgf_chunk"):
+        if not hasattr(timed[0], "qgf_chunk"):
             raise QGFError(f"The server at {self.host_port} is not a qgf server (its actions carry no normalized chunk); start it with `qgf serve`.")
-        actions = np.stack([np.asarray(a.get_action(), dtype=np.float32) for a in timed])
-        chunk = np.asarray(timed[0].qgf_chunk, dtype=np.float32)
+        actions = np.stack([_array(a.get_action()).astype(np.float32) for a in timed])
+        chunk = _array(timed[0].qgf_chunk).astype(np.float32)
         diagnostics = getattr(timed[0], "qgf_diagnostics", None)
         # Like the in-process source: diagnostics only when a critic scored the chunk.
         scored = diagnostics is not None and diagnostics.get("q_unguided") is not None or (diagnostics or {}).get("q_guided") is not None

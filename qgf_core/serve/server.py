@@ -208,6 +208,7 @@ class QGFPolicyServer(PolicyServer):
             "guidance": self.guidance.to_dict() if self.guidance is not None else None,
             "cameras": list(self.frozen.camera_keys),
             "state_dim": self.frozen.state_dim,
+            "action_dim": self.frozen.action_dim,  # what our client checks every reply against
             "chunk_size": self.frozen.chunk_size,
         }
 
