@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 from rich.markup import escape
@@ -64,6 +65,8 @@ def friendly_message(exc: BaseException) -> str | None:
         return escape(f"File not found: {exc.filename or exc}.")
     if isinstance(exc, PermissionError):
         return escape(f"Permission denied: {exc.filename or exc}.")
+    if isinstance(exc, OSError) and exc.errno == errno.EROFS:  # a read-only data directory, reached past the checks at the door
+        return escape(f"Cannot write {exc.filename or 'a file'}: it is on a read-only file system; pass a --data-dir / --out on a writable disk.")
     name = type(exc).__name__
     if name in {"OfflineModeIsEnabled", "LocalEntryNotFoundError"}:
         return escape(f"Hub access is offline and the model is not in the local cache ({exc}); pass a local checkpoint directory.")

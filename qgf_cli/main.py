@@ -101,6 +101,52 @@ def _interrupted() -> None:
     sys.exit(130)
 
 
+_OUTPUT_ERRNOS = ("ENOSPC", "EDQUOT", "EFBIG", "EIO")  # not EPIPE: `qgf report | head` is fine
+
+
+def _is_stdout_failure(exc: BaseException) -> bool:
+    """True for an OSError raised while writing standard output (`qgf report > /dev/full`, a closed pipe)."""
+    import errno
+
+    if not isinstance(exc, OSError) or exc.filename is not None or exc.errno not in {getattr(errno, n) for n in _OUTPUT_ERRNOS}:
+        return False
+    tb = exc.__traceback__
+    while tb is not None:
+        names = tb.tb_frame.f_locals
+        # print()/click's echo hold stdout as `file`, rich's Console as `self.file`
+        if any(v is sys.stdout for v in names.values()) or getattr(names.get("self"), "file", None) is sys.stdout:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _stdout_failed(exc: OSError) -> None:
+    """One sentence on stderr, exit 2; stdout is pointed at /dev/null so the interpreter's last flush stays quiet."""
+    import os
+
+    from rich.console import Console
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    reason = exc.strerror or type(exc).__name__
+    Console(stderr=True, soft_wrap=True).print(
+        f"[bold red]Error:[/bold red] Could not write the output to standard output ({reason}); send it to a file on a disk "
+        "with space or to a program that reads it.", highlight=False)
+    sys.exit(2)
+
+
+def _flush_stdout() -> None:
+    """Flush stdout inside `main`, so a failing last write is one sentence rather than the interpreter's 'Exception ignored'."""
+    try:
+        sys.stdout.flush()
+    except OSError as exc:
+        _stdout_failed(exc)
+    except ValueError:  # closed
+        pass
+
+
 def main() -> None:
     """Console entry point: known errors become one red sentence and exit code 2."""
     import os
@@ -118,12 +164,15 @@ def main() -> None:
         # "Aborted." and exit 1): say what was kept, and exit 130 either way.
         if exc.code in (1, 130) and _caused_by_interrupt(exc):
             _interrupted()
+        _flush_stdout()
         raise
     except KeyboardInterrupt:  # outside typer's handling (e.g. while the command was being set up)
         _interrupted()
     except Exception as exc:  # noqa: BLE001 - the one place that turns errors into messages
         from qgf_cli.errors import friendly_message
 
+        if _is_stdout_failure(exc) and not debug:
+            _stdout_failed(exc)
         message = friendly_message(exc)
         if message is None or debug:
             raise

@@ -80,9 +80,33 @@ def shipped_critic_dir() -> Path:
     return Path(__file__).resolve().parent / "assets" / "critic"
 
 
+def check_critic_weights(directory: Path) -> Path:
+    """Refuse, in one sentence, a critic whose model.safetensors is missing, truncated or corrupt (only its
+    header is read), so `record` and `serve` say so before they load a policy; returns `directory`."""
+    weights = Path(directory) / "model.safetensors"
+    if not weights.is_file():
+        raise QGFError(f"Critic {directory} has no model.safetensors; pass a directory written by `qgf train`.")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(weights), framework="numpy"):
+            pass
+    except Exception as exc:  # noqa: BLE001 - safetensors' own error type, OSError, ...: all say the file is bad
+        reason = str(exc).strip().splitlines()[0].rstrip(".") if str(exc).strip() else type(exc).__name__
+        raise QGFError(f"{weights} is not a readable safetensors file ({reason}): it is truncated or corrupt; "
+                       "re-run `qgf train` for it or pass another --critic.") from None
+    return directory
+
+
 def resolve_critic(spec: str | None, root: str | os.PathLike | None = None, *, say=None) -> Path | None:
     """`None` -> None; `latest` -> newest finished critic under data/critics/ (the shipped critic when there
-    is none yet, said through `say`); `shipped` -> the shipped critic; anything else -> that directory."""
+    is none yet, said through `say`); `shipped` -> the shipped critic; anything else -> that directory.
+    Its weights' header is checked (`check_critic_weights`)."""
+    found = _resolve_critic(spec, root, say=say)
+    return None if found is None else check_critic_weights(found)
+
+
+def _resolve_critic(spec: str | None, root: str | os.PathLike | None = None, *, say=None) -> Path | None:
     if spec is None:
         return None
     if spec == SHIPPED_CRITIC:

@@ -46,6 +46,9 @@ def command(
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)  # torchcodec fallback noise; we decode with PyAV
     console = Console(stderr=True)
     out = out or paths.chunks_path(data_dir)
+    from qgf_core.files import check_replaceable
+
+    check_replaceable(out)  # a device, directory or link there: refused before any dataset is read
     replaced = out.exists()
     summary = align(
         list(datasets or [paths.raw_dir(data_dir)]), out, policy=policy, val_episodes=val_episodes, seed=seed,

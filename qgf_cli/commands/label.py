@@ -125,6 +125,9 @@ def command(
     if not list_only:  # any change to the labels starts from a recording whose files agree
         if not Path(dataset).is_dir():
             read_info(dataset)  # says that it does not exist
+        from qgf_core.rollouts.recovery import check_dataset_path
+
+        check_dataset_path(Path(dataset), "label", "labels are written beside the data, so copy the dataset to a writable disk")
         report = recover_recording(dataset)
         if report.busy:
             raise QGFError(f"{dataset} is being recorded right now; label it once `qgf record` has finished.")

@@ -71,6 +71,10 @@ def command(
     from qgf_core.errors import QGFError
     from qgf_core.paths import raw_dir, resolve_critic
 
+    from qgf_core.rollouts.recorder import RecordConfig
+
+    # Counts and the clock are refused here, before any model, dataset or server is touched.
+    RecordConfig(episodes=episodes, replan_every=replan_every, timeout_s=timeout_s, scene_repeats=scene_repeats, workers=workers)
     console = Console(stderr=True)
     beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
     critic_dir = resolve_critic(critic, data_dir)

@@ -152,7 +152,11 @@ def load_critic(directory: str | os.PathLike, policy=None, token_form: str | Non
         for _ in range(int(config["members"]))
     ]
     ensemble = CriticEnsemble(members)
-    state = load_file(str(directory / WEIGHTS))
+    try:
+        state = load_file(str(directory / WEIGHTS))
+    except Exception as exc:  # noqa: BLE001 - a truncated or corrupt file (safetensors' own error type)
+        raise QGFError(f"{directory / WEIGHTS} is not a readable safetensors file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__}); "
+                       "re-run `qgf train`.") from None
     try:
         ensemble.load_state_dict(state, strict=True)
     except RuntimeError as exc:

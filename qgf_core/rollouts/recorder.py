@@ -15,6 +15,7 @@ episode in progress and leaves the dataset readable.
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import threading
 import time
@@ -57,8 +58,9 @@ class RecordConfig:
             raise QGFError(f"--episodes must be at least 1 (got {self.episodes}).")
         if not 1 <= self.replan_every <= 50:
             raise QGFError(f"--replan-every must be between 1 and 50 actions of a 50-step chunk (got {self.replan_every}).")
-        if self.timeout_s <= 0:
-            raise QGFError(f"--timeout-s must be positive (got {self.timeout_s:g}).")
+        # NaN passed `<= 0` and crashed the simulator's step count; 1e-9 gave a one-step "timeout" episode.
+        if not (isinstance(self.timeout_s, (int, float)) and math.isfinite(self.timeout_s) and self.timeout_s >= 1 / self.fps):
+            raise QGFError(f"--timeout-s must be a finite number of seconds, at least one control step (1/{self.fps} s); got {self.timeout_s:g}.")
 
 
 class Embodiment(Protocol):

@@ -59,14 +59,18 @@ NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 # ----------------------------------------------------------------------------------------------- paths
 
 
-def check_dataset_path(root: Path) -> None:
-    """Refuse, in one sentence, a dataset directory that cannot be one (a regular file on its path)."""
+def check_dataset_path(root: Path, doing: str = "record into", remedy: str = "pass a --data-dir / --out on a writable disk") -> None:
+    """Refuse, in one sentence, a dataset directory that cannot be one (a regular file on its path) or that
+    cannot be written (its nearest existing folder is on a read-only file system or not writable)."""
     root = Path(root)
     for part in (root, *root.parents):
         if part.exists():
             if not part.is_dir():
                 where = "is a regular file" if part == root else f"sits under {part}, which is a regular file"
                 raise QGFError(f"Cannot record into {root}: it {where}, not a directory; pass a --data-dir / --out that is a directory.")
+            if not os.access(part, os.W_OK):  # access() answers for this user and says EROFS even to root
+                why = "on a read-only file system" if os.statvfs(part).f_flag & os.ST_RDONLY else "not writable by this user"
+                raise QGFError(f"Cannot {doing} {root}: {part} is {why}; {remedy}.")
             return
 
 
