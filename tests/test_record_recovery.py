@@ -366,7 +366,7 @@ def test_label_list_reports_agreement_and_disagreement(rec):
     tear_after_dataset_save(rec)
     (rec / "meta" / "episodes" / "chunk-000" / "file-003.parquet").write_bytes(b"")
     result = qgf("label", rec, "--list")  # reads a torn recording without a traceback, changes nothing
-    assert result.exit_code == 0, result.output + repr(result.exception)
+    assert result.exit_code == 1, result.output + repr(result.exception)  # issue 29 item 5: it printed "Fix: ... --repair" and exited 0
     assert "Inconsistent:" in result.output and "file-003.parquet is 0 bytes" in result.output
     assert "counts 4 episode(s), 3 are complete" in result.output
     assert f"qgf label {rec} --repair" in " ".join(result.output.split())
@@ -384,6 +384,7 @@ def test_label_list_reports_agreement_and_disagreement(rec):
     write_labels(rec, labels)
     result = qgf("label", rec, "--list")
     assert "Inconsistent:" in result.output and "labels episodes 7" in " ".join(result.output.split())
+    assert result.exit_code == 1, result.output
 
 
 def test_disk_full_while_saving_keeps_earlier_episodes(rec):

@@ -106,8 +106,8 @@ def command(
     Example: qgf label data/raw/baseline-20250101-120000 --list
 
     `--list` ends with one line saying whether meta/info.json, the episode metadata, qgf_session.json
-    and qgf_labels.json agree; `--repair` (and any labelling) first rolls back an episode that an
-    interrupted `qgf record` left half-saved.
+    and qgf_labels.json agree, and the exit code is 1 when they do not (0 when they do); `--repair` (and
+    any labelling) first rolls back an episode that an interrupted `qgf record` left half-saved.
     """
     from rich.console import Console
     from rich.markup import escape
@@ -139,6 +139,8 @@ def command(
         check = check_consistency(dataset)
         for line in check.lines():
             console.print(escape(line), style=None if check.ok else "red", soft_wrap=True)
+        if not check.ok and not check.busy:
+            raise typer.Exit(1)  # a script must tell "Inconsistent ... Fix: --repair" from a clean check
         return
     if episode is not None:
         value = check_outcome(SHORTCUTS.get(outcome.strip().lower(), outcome))
