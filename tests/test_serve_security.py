@@ -509,3 +509,62 @@ def test_canonical_dtypes_of_every_byte_order_still_round_trip():
             np.testing.assert_array_equal(back, plain)
             assert safe_loads(pickle.dumps(np.dtype(dt), protocol=protocol)) == np.dtype(dt)
     assert safe_loads(pickle.dumps(_ArrayOf(_ForgedDtype("u1", CANONICAL_U1)))).tolist() == [1, 2, 3, 4]
+
+
+# --- bounds at the door (issue 29 item 7) -----------------------------------------------------------
+
+
+def test_absurd_states_timestamps_and_a_missing_task_are_refused_and_bounds_are_configurable(tiny_policy, tiny_observation, tmp_path):
+    """Before issue 29 a state of 1e30 was served (Q = 2.7e28 in the log), timestamps -1 and 1e300 and no task too."""
+    import grpc
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import send_bytes_in_chunks
+
+    from qgf_core.errors import QGFError
+    from qgf_core.serve import ServeConfig
+    from qgf_core.serve.client import RemoteChunkSource
+
+    for bad in ({"max_abs_state": float("nan")}, {"max_abs_state": 0}, {"max_timestamp_s": float("inf")}):
+        with pytest.raises(QGFError, match=f"ServeConfig.{next(iter(bad))} must be a positive finite number"):
+            ServeConfig(**bad)
+
+    def send(remote, good, step, stamp=None, drop=(), **changes):
+        raw = {k: v for k, v in {**good, **changes}.items() if k not in drop}
+        obs = TimedObservation(timestamp=time.time() if stamp is None else stamp, timestep=step, observation=raw, must_go=True)
+        return remote.stub.SendObservations(send_bytes_in_chunks(pickle.dumps(obs), services_pb2.Observation, silent=True), timeout=30)
+
+    running = serve(tiny_policy, tmp_path)
+    try:
+        remote = RemoteChunkSource(running.address)
+        remote.next_chunk(tiny_observation, TASK)
+        good = remote._raw_observation(tiny_observation, TASK)
+        joint = next(k for k in good if k.endswith(".pos"))
+        refused = {
+            "state 1e30": dict(changes={joint: 1e30}, says=f"state value '{joint}' is 1e+30, beyond this server's bound of +-1e+06"),
+            "state 3e38": dict(changes={joint: np.float32(3e38)}, says="beyond this server's bound of +-1e+06"),
+            "state -2e6": dict(changes={joint: -2e6}, says="is -2e+06, beyond this server's bound"),
+            "timestamp -1": dict(stamp=-1.0, says="has timestamp -1; it must be seconds since the epoch as time.time() gives them, from 0 to 4.29497e+09"),
+            "timestamp 1e300": dict(stamp=1e300, says="has timestamp 1e+300"),
+            "no task": dict(drop=("task",), says="has no task; send the instruction text under 'task'"),
+            "task None": dict(changes={"task": None}, says="task is a NoneType; it must be the instruction text"),
+        }
+        for name, case in refused.items():
+            err = _rpc_error(lambda: send(remote, good, 7, case.get("stamp"), case.get("drop", ()), **case.get("changes", {})))
+            assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and case["says"] in err.details(), (name, err.details())
+        for step, (stamp, changes) in enumerate([(0.0, {joint: 1e5}), (None, {"task": ""}), (2.0**32, {joint: -1e6})]):
+            send(remote, good, 100 + step, stamp, **changes)  # inside the bounds: served, "" is the policy's own task
+            assert len(remote.receive()) == 50
+        remote.close()
+    finally:
+        running.stop()
+
+    running = serve(tiny_policy, tmp_path, max_abs_state=1e31, max_timestamp_s=1e301)  # a robot that needs more
+    try:
+        remote = RemoteChunkSource(running.address)
+        remote.next_chunk(tiny_observation, TASK)
+        send(remote, good, 3, 1e300, **{joint: 1e30})
+        assert len(remote.receive()) == 50
+        remote.close()
+    finally:
+        running.stop()

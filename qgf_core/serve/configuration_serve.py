@@ -9,6 +9,7 @@ from pathlib import Path
 
 from qgf_core.errors import QGFError
 from qgf_core.guidance.configuration_guidance import GuidanceConfig
+from qgf_core.serve.validation import MAX_ABS_STATE, MAX_TIMESTAMP_S
 
 DEFAULT_PORT = 8080
 """lerobot's own default: `robot_client --server_address` defaults to localhost:8080."""
@@ -49,6 +50,8 @@ class ServeConfig:
     obs_queue_timeout: float = 2.0  # seconds GetActions waits for an observation before answering empty
     max_workers: int = 4  # gRPC worker threads (lerobot's stock server uses 4)
     max_observation_bytes: int = MAX_OBSERVATION_BYTES  # one observation stream; larger ones are refused (RESOURCE_EXHAUSTED)
+    max_abs_state: float = MAX_ABS_STATE  # every state value within +-this (robot units), else INVALID_ARGUMENT; raise it for encoder ticks
+    max_timestamp_s: float = MAX_TIMESTAMP_S  # an observation's timestamp in [0, this] (time.time() seconds; 2**32 is the year 2106)
 
     def __post_init__(self) -> None:
         if not 0 <= int(self.port) <= 65535:
@@ -59,6 +62,10 @@ class ServeConfig:
             raise QGFError(f"--fps must be positive (got {self.fps}).")
         if not int(self.max_observation_bytes) > 0:
             raise QGFError(f"max_observation_bytes must be positive (got {self.max_observation_bytes}).")
+        for name in ("max_abs_state", "max_timestamp_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 < value < float("inf")):
+                raise QGFError(f"ServeConfig.{name} must be a positive finite number (got {value!r}).")
 
 
 def is_loopback(host: str) -> bool:

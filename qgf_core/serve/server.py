@@ -75,7 +75,13 @@ from qgf_core.serve.configuration_serve import (  # noqa: E402
     default_log_path,
 )
 from qgf_core.serve.safe_pickle import RefusedPayload, safe_loads, short  # noqa: E402
-from qgf_core.serve.validation import check_instructions, check_observation, check_policy_config  # noqa: E402
+from qgf_core.serve.validation import (  # noqa: E402
+    MAX_ABS_STATE,
+    MAX_TIMESTAMP_S,
+    check_instructions,
+    check_observation,
+    check_policy_config,
+)
 
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # one gRPC message; lerobot streams observations in 2 MB chunks
 MAX_REFUSAL_CHARS = 600  # a refusal sentence, client text included (gRPC metadata holds 8 KB)
@@ -160,6 +166,8 @@ class QGFPolicyServer(PolicyServer):
         say: Callable[[str], None] = print,
         critic_dir: Path | None = None,
         max_observation_bytes: int = MAX_OBSERVATION_BYTES,
+        max_abs_state: float = MAX_ABS_STATE,
+        max_timestamp_s: float = MAX_TIMESTAMP_S,
     ):
         super().__init__(PolicyServerConfig(port=DEFAULT_PORT, fps=fps, inference_latency=0.0, obs_queue_timeout=obs_queue_timeout))
         self.logger.setLevel(logging.WARNING)
@@ -183,6 +191,7 @@ class QGFPolicyServer(PolicyServer):
         self._predict_lock = threading.Lock()  # one model, one noise generator: one chunk at a time
         self._served_json = json.dumps(self.served())
         self.max_observation_bytes = int(max_observation_bytes)
+        self.bounds = {"max_abs_state": float(max_abs_state), "max_timestamp_s": float(max_timestamp_s)}  # check_observation's
 
     # ------------------------------------------------------------------ protocol
 
@@ -309,7 +318,8 @@ class QGFPolicyServer(PolicyServer):
             observation = safe_loads(data, "observation")  # never plain pickle: a payload must not run code
         except RefusedPayload as exc:
             self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, str(exc))
-        problem = self._check("observation", check_observation, observation, self.lerobot_features, self.frozen.camera_keys, self.rename_map)
+        problem = self._check("observation", lambda *a: check_observation(*a, **self.bounds), observation, self.lerobot_features,
+                              self.frozen.camera_keys, self.rename_map)
         if problem:
             self._refuse(context, grpc.StatusCode.INVALID_ARGUMENT, problem)
         self.fps_tracker.calculate_fps_metrics(observation.get_timestamp())
@@ -332,7 +342,8 @@ class QGFPolicyServer(PolicyServer):
         frozen = self.frozen
         raw = observation_t.get_observation()
         t0 = time.perf_counter()
-        # The stock client sends task "" when none is configured; SmolVLA then gets the policy's own task.
+        # A task is required at the door (check_observation); the stock client sends "" when none is configured,
+        # and that explicitly means the policy's own instruction.
         task = raw.get("task") if isinstance(raw.get("task"), str) and raw.get("task").strip() else frozen.task
         if raw.get("qgf.noise_seed") is not None:  # a qgf client starting an episode: reproducible noise
             self.generator.manual_seed(int(raw["qgf.noise_seed"]))
@@ -444,6 +455,8 @@ def start_server(config: ServeConfig, say: Callable[[str], None] = print, frozen
         say=say,
         critic_dir=critic_dir,
         max_observation_bytes=config.max_observation_bytes,
+        max_abs_state=config.max_abs_state,
+        max_timestamp_s=config.max_timestamp_s,
     )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.max_workers),

@@ -32,6 +32,12 @@ MAX_IMAGE_SIDE = 8192
 MAX_FEATURES = 256
 MAX_TASK_CHARS = 10_000
 MAX_SEED = 2**63  # seeds and timesteps: non-negative and inside int64
+MAX_ABS_STATE = 1e6
+"""Default bound on every state value (robot units). Joint angles in rad or degrees, positions in mm and
+encoder ticks fit; 1e30 does not (it reached the critic as Q = 2.7e28). `ServeConfig.max_abs_state` raises it."""
+MAX_TIMESTAMP_S = 2.0**32
+"""Default bound on an observation's timestamp: seconds since the epoch as `time.time()` gives them
+(2**32 s is the year 2106); negative ones are refused. `ServeConfig.max_timestamp_s` changes it."""
 POLICY_CONFIG_FIELDS = {"policy_type", "pretrained_name_or_path", "lerobot_features", "actions_per_chunk"}
 POLICY_CONFIG_OPTIONAL = {"device", "rename_map"}
 OBSERVATION_FIELDS = {"timestamp", "timestep", "observation"}
@@ -190,8 +196,13 @@ def _number_problem(value: Any) -> str | None:
     return None
 
 
-def check_observation(timed_observation: Any, lerobot_features: dict, camera_keys: list[str], rename_map: dict | None = None) -> str | None:
-    """Every field the prediction path reads: timestep, timestamp, must_go, cameras, state values, task, seed."""
+def check_observation(timed_observation: Any, lerobot_features: dict, camera_keys: list[str], rename_map: dict | None = None, *,
+                      max_abs_state: float = MAX_ABS_STATE, max_timestamp_s: float = MAX_TIMESTAMP_S) -> str | None:
+    """Every field the prediction path reads: timestep, timestamp, must_go, cameras, state values, task, seed.
+
+    Bounds beyond the types: every state value within +-`max_abs_state`, the timestamp in [0,
+    `max_timestamp_s`], and a `task` entry present (lerobot's robot client always sends one; "" means
+    the policy's own instruction, which the server then uses explicitly)."""
     from lerobot.async_inference.helpers import TimedObservation
 
     if not isinstance(timed_observation, TimedObservation):
@@ -205,6 +216,9 @@ def check_observation(timed_observation: Any, lerobot_features: dict, camera_key
     stamp = timed_observation.timestamp
     if isinstance(stamp, (bool, np.bool_)) or not isinstance(stamp, numbers.Real) or not math.isfinite(float(stamp)):
         return f"Observation #{step} has timestamp {short(stamp)}; it must be a finite number of seconds (time.time())."
+    if not 0 <= float(stamp) <= max_timestamp_s:
+        return (f"Observation #{step} has timestamp {float(stamp):g}; it must be seconds since the epoch as time.time() gives them, "
+                f"from 0 to {max_timestamp_s:g} (ServeConfig.max_timestamp_s).")
     must_go = getattr(timed_observation, "must_go", False)
     if not isinstance(must_go, (bool, np.bool_)):
         return f"Observation #{step} has must_go {short(must_go)}; it must be True or False."
@@ -242,8 +256,15 @@ def check_observation(timed_observation: Any, lerobot_features: dict, camera_key
                 problem = _number_problem(obs[n])
                 if problem:
                     return f"Observation #{step} state value {short(n, 80)!r} is {problem}; every state value must be finite and a single number."
+                value = float(_as_array(obs[n]).item() if hasattr(obs[n], "shape") else obs[n])
+                if not abs(value) <= max_abs_state:
+                    return (f"Observation #{step} state value {short(n, 80)!r} is {value:g}, beyond this server's bound of +-{max_abs_state:g} "
+                            "(robot units); send the robot's real state, or raise ServeConfig.max_abs_state for a robot whose units are larger.")
+    if "task" not in obs:
+        return (f"Observation #{step} has no task; send the instruction text under 'task' as lerobot's robot client does "
+                "(an empty string asks for the policy's own instruction).")
     task = obs.get("task")
-    if task is not None and not isinstance(task, str):
+    if not isinstance(task, str):
         return f"Observation #{step} task is a {short(type(task).__name__, 80)}; it must be the instruction text."
     if isinstance(task, str) and len(task) > MAX_TASK_CHARS:
         return f"Observation #{step} task has {len(task)} characters; an instruction has at most {MAX_TASK_CHARS}."
