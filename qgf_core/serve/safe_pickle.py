@@ -46,7 +46,10 @@ class RefusedPayload(Exception):
 def short(value: Any, limit: int = MAX_ECHO) -> str:
     """`repr`-like text of client data, cut to `limit` characters (a 1 MB string must not become a 1 MB error)."""
     text = value if isinstance(value, str) else repr(value)
-    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
+    if len(text) > limit:
+        text = text[:limit] + f"... ({len(text)} characters)"
+    # One line: a numpy array's repr spans several, and a refusal is one sentence.
+    return " ".join(text.split()) if any(c in text for c in "\n\r\t\x0b\x0c") else text
 
 
 class _NdarrayToken:
