@@ -84,7 +84,9 @@ def command(
     shown = condition or ("served" if server is not None else default_condition(critic, guidance))
     name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
-    if resume and not root.exists():
+    from qgf_core.rollouts.recovery import staging_dir
+
+    if resume and not root.exists() and not staging_dir(root).exists():  # a staged first episode is resumed from
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
 
     from qgf_core.rollouts.command import RecordRequest, record

@@ -93,7 +93,8 @@ def find_datasets(paths: list[Path]) -> list[Path]:
         if is_dataset_dir(p):
             found.append(p)
             continue
-        inner = sorted(d for d in p.iterdir() if d.is_dir() and is_dataset_dir(d))
+        # Hidden directories are not sessions (a recording staged until its first episode, `.name.first-episode`).
+        inner = sorted(d for d in p.iterdir() if d.is_dir() and not d.name.startswith(".") and is_dataset_dir(d))
         if not inner:
             raise QGFError(f"{p} is neither a LeRobotDataset (no meta/info.json) nor a folder of them; pass a dataset directory.")
         found.extend(inner)

@@ -282,11 +282,12 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
                                      "noise_scale": request.noise_scale if request.noise_scale != 1.0 else None}.items() if v},
             qgf_version=__version__,
         )
-        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume)
+        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume,
+                               stage_first_episode=not request.resume)
         if request.resume:
             session = resume_session(request.root, session, request.seed)
         else:
-            write_session(request.root, session)  # a session file from the start, so --resume works after a kill
+            write_session(writer.root, session)  # a session file from the start (in the staged directory until episode 0)
         with progress(console) as bar:
             task = bar.add_task(f"record {request.root.name}", total=config.episodes, info="0 successes")
 

@@ -25,6 +25,7 @@ import errno
 import hashlib
 import json
 import logging
+import os
 import shutil
 import sys
 import weakref
@@ -229,10 +230,10 @@ class EpisodeMetadataCache:
             return load_episodes(root)
 
 
-def _let_go(root: Path, handler: logging.Handler) -> None:
+def _let_go(root: Path | list, handler: logging.Handler) -> None:
     from qgf_core.rollouts.recovery import release_lock
 
-    release_lock(root)
+    release_lock(root[0] if isinstance(root, list) else root)  # a list: where the writer's directory is now
     logging.getLogger(IMAGE_WRITER_LOGGER).removeHandler(handler)
 
 
@@ -246,7 +247,12 @@ class RolloutWriter:
     Usage: `add_frame(...)` for each frame, then `save_episode()` (or `discard_episode()`).
     """
 
-    def __init__(self, root: Path, features: dict[str, dict], *, fps: int = FPS, robot_type: str | None = None, resume: bool = False):
+    def __init__(self, root: Path, features: dict[str, dict], *, fps: int = FPS, robot_type: str | None = None, resume: bool = False,
+                 stage_first_episode: bool = False):
+        """`stage_first_episode` (what `qgf record` asks for a new recording): the dataset is written into a
+        hidden sibling (`recovery.staging_dir`) until its first episode is saved, labelled and listed
+        (`publish_first_episode`, called by the recorder), then renamed into place; so a recording killed
+        before its first episode leaves nothing under its name, never a dataset LeRobotDataset cannot read."""
         import datasets
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -256,6 +262,8 @@ class RolloutWriter:
         self.root = Path(root)
         recovery.check_dataset_path(self.root)
         self.repo_id = repo_id_for(self.root)
+        self.final_root = self.root
+        self._where = [self.root]  # the directory as it is named now (staging, then the final name)
         self.features = features
         self._dataset: LeRobotDataset | None = None
         self._episode_metadata = EpisodeMetadataCache()
@@ -264,7 +272,7 @@ class RolloutWriter:
         logging.getLogger(IMAGE_WRITER_LOGGER).addHandler(self._image_errors)
         # The recording lock (taken below, or already by `qgf record`) goes when the writer does, so a
         # process that recorded in-process (tests, notebooks) does not keep the directory locked.
-        weakref.finalize(self, _let_go, self.root, self._image_errors)
+        weakref.finalize(self, _let_go, self._where, self._image_errors)
         use_videos = any(spec["dtype"] == "video" for spec in features.values())
         if resume:
             report = recovery.recover_recording(self.root, keep_lock=True)
@@ -284,6 +292,8 @@ class RolloutWriter:
             if self.root.exists():
                 recovery.release_lock(self.root)
                 self.root.rmdir()  # lerobot's create() wants to make the directory itself
+            if stage_first_episode:
+                self.root = self._where[0] = recovery.clear_staging(self.final_root)
             try:
                 self._dataset = LeRobotDataset.create(
                     repo_id=self.repo_id, fps=fps, features=features, root=self.root,
@@ -403,9 +413,21 @@ class RolloutWriter:
             self._dataset = None
         self._remove_unsaved_frames()
 
+    def publish_first_episode(self) -> None:
+        """A staged recording whose first episode is complete (dataset, label, session) takes its name: one rename."""
+        if self.root == self.final_root:
+            return
+        from qgf_core.rollouts import recovery
+
+        if self.final_root.exists():  # an empty directory only (checked at creation); rename() replaces it
+            self.final_root.rmdir()
+        os.rename(self.root, self.final_root)
+        recovery.move_lock(self.root, self.final_root)
+        self.root = self._where[0] = self.final_root
+
     def close(self) -> None:
         self.discard_episode()
-        _let_go(self.root, self._image_errors)
+        _let_go(self._where, self._image_errors)
 
 
 def open_dataset(root: Path, **kwargs):

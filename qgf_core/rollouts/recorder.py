@@ -254,6 +254,9 @@ def save_episode(root: Path, writer, session: Session, result: EpisodeResult, se
         )
         session.episodes.append(record)
         write_session(root, session)
+        publish = getattr(writer, "publish_first_episode", None)  # a staged new recording takes its name now
+        if publish is not None:
+            publish()
     return record
 
 
@@ -288,11 +291,10 @@ def record_session(
     (embodiment, source) pair in a fresh process), episodes run in parallel worker processes; they
     are seeded like the serial loop and written in episode order, so the dataset is the same.
     """
-    root = writer.root
     figures = SessionProgress()
 
     def finished(result: EpisodeResult, seed: int | None) -> None:
-        save_episode(root, writer, session, result, seed)
+        save_episode(writer.root, writer, session, result, seed)  # writer.root: staged until the first episode
         figures.done += 1
         figures.successes += result.outcome == "success"
         figures.steps += result.steps

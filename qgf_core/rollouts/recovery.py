@@ -126,6 +126,13 @@ def holds_lock(root: Path) -> bool:
         return False
 
 
+def move_lock(old: Path, new: Path) -> None:
+    """The lock this process holds on `old` now belongs to `new` (the same directory, renamed)."""
+    held = _HELD.pop(str(Path(old).resolve()), None)  # keyed by the resolved path, as acquire_lock took it
+    if held is not None:
+        _HELD[str(Path(new).resolve())] = held
+
+
 def release_lock(root: Path) -> None:
     held = _HELD.pop(str(Path(root).resolve()), None)
     if held is not None:
@@ -764,6 +771,44 @@ def _ranges(indices) -> str:
 
 # ----------------------------------------------------------------------------------------------- record
 
+STAGING_SUFFIX = ".first-episode"
+
+
+def staging_dir(root: Path) -> Path:
+    """Where `qgf record` writes a new recording until its first episode is complete: a hidden sibling
+    (`align` and `report` skip hidden directories), renamed to `root` in one step afterwards."""
+    root = Path(root)
+    return root.parent / f".{root.name}{STAGING_SUFFIX}"
+
+
+def clear_staging(root: Path) -> Path:
+    """The empty staging directory of `root`'s new recording; a leftover of a killed run is removed first."""
+    staging = staging_dir(root)
+    if staging.exists():
+        if is_busy(staging):
+            raise QGFError(f"Another process is starting a recording into {root} right now; wait for it, or record into another --name/--out.")
+        release_lock(staging)
+        shutil.rmtree(staging)
+    return staging
+
+
+def _adopt_staging(root: Path, say: Callable[[str], None]) -> None:
+    """A killed run's staged recording: renamed into place when its first episode was complete (the kill came
+    between listing it and the rename), else removed; either way nothing half-written stays behind."""
+    staging = staging_dir(root)
+    if not staging.is_dir() or is_busy(staging):
+        return  # a live run's staging is its own (clear_staging refuses a second one)
+    scan = scan_recording(staging) if (staging / INFO).exists() else None
+    if scan is not None and scan.complete >= 1 and scan.session is not None and (not root.exists() or not any(root.iterdir())):
+        if root.exists():
+            root.rmdir()
+        os.rename(staging, root)
+        say(f"{root}: its first episode had been saved just before the recording stopped; it is kept.")
+        return
+    shutil.rmtree(staging)
+    say(f"Removed {staging}: a recording interrupted before its first episode was saved (nothing of it was finished).")
+
+
 
 def open_recording(root: Path, *, resume: bool, episodes: int | None = None, say: Callable[[str], None] | None = None,
                    console=None) -> bool:
@@ -776,6 +821,10 @@ def open_recording(root: Path, *, resume: bool, episodes: int | None = None, say
             (lambda line: console.print(line, markup=False, highlight=False, soft_wrap=True))
     root = Path(root)
     check_dataset_path(root)
+    _adopt_staging(root, say)
+    if resume and not root.exists():
+        say(f"Nothing to resume in {root}: recording {episodes or ''} episode(s) from the start instead.".replace("  ", " "))
+        return False
     report = recover_recording(root, keep_lock=True, clear_if_empty=True)
     if report.busy:
         raise QGFError(f"Another process is recording into {root} right now; wait for it to finish, or record into another --name/--out.")
