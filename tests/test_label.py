@@ -32,7 +32,7 @@ def dataset(recorded, tmp_path):
 
 def test_list_shows_every_episode_with_outcome_and_source(dataset):
     result = qgf("label", dataset, "--list")
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1, result.output  # episode 2 has no label: the check says "Inconsistent" (issue 29 item 5)
     lines = [line for line in result.output.splitlines() if line.startswith("│")]
     assert len(lines) == 3
     assert "success" in lines[0] and "simulator" in lines[0] and "30" in lines[0]
