@@ -68,6 +68,8 @@ def _reply(timestep: int, kind: str):
         timed[1].action = "forward"
     elif kind == "a bool chunk":
         timed[0].qgf_chunk = np.zeros((N, A), dtype=bool)
+    elif kind == "a bool action":
+        timed[2].action = torch.zeros(A, dtype=torch.bool)
     return pickle.dumps(timed)
 
 
@@ -85,6 +87,7 @@ BAD_REPLIES = {
     "a set in the diagnostics": r"diagnostics hold a set",
     "a string action": r"action 1 is a str, not a numeric tensor",
     "a bool chunk": r"normalized chunk is a ndarray, not a numeric array",
+    "a bool action": r"action 2 is a Tensor, not a numeric tensor",
 }
 
 

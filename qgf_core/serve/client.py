@@ -43,7 +43,10 @@ def _array(value: Any) -> np.ndarray | None:
     """A numeric numpy array of a numpy array or torch tensor; None for anything else."""
     if hasattr(value, "detach") and type(value).__module__.startswith("torch"):
         try:
-            value = value.detach().cpu().float().numpy()
+            tensor = value.detach().cpu()
+            if str(tensor.dtype) in ("torch.bfloat16", "torch.float16"):  # numpy has no bfloat16
+                tensor = tensor.float()
+            value = tensor.numpy()  # a bool tensor stays bool, and is refused below like a numpy one
         except Exception:  # noqa: BLE001 - a tensor numpy cannot hold is not an action
             return None
     if not isinstance(value, np.ndarray) or value.dtype.kind not in "iuf":
