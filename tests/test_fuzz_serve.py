@@ -126,14 +126,15 @@ def test_long_fuzz_against_a_real_serve_process(tiny_policy_dir, tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "qgf_cli.main", "serve", "--policy", str(tiny_policy_dir), "--no-critic", "--port", "0",
            "--device", "cpu", "--seed", "0", "--log-file", str(tmp_path / "serve.jsonl"), "--log-every", "0"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+    console = tmp_path / "serve.stderr"  # a file, not a pipe: a refusal is a warning line, and a full pipe would stall the server
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=console.open("w"), text=True)
     try:
-        address = None
+        address, deadline = None, time.monotonic() + 300
         while address is None:
-            line = proc.stderr.readline()
-            assert line, "qgf serve exited before listening"
-            if line.startswith("Listening on "):
-                address = line.split()[2].rstrip(";")
+            assert proc.poll() is None and time.monotonic() < deadline, console.read_text()[-3000:]
+            lines = [line for line in console.read_text().splitlines() if line.startswith("Listening on ")]
+            address = lines[0].split()[2].rstrip(";") if lines else None
+            time.sleep(0.1)
         rounds, memory = [], []
         for seed in range(4):
             rounds.append(fuzz(address, 5000, seed=1000 + seed))
@@ -141,7 +142,7 @@ def test_long_fuzz_against_a_real_serve_process(tiny_policy_dir, tmp_path):
         assert proc.poll() is None, "the server died"
     finally:
         proc.terminate()
-        proc.communicate(timeout=60)
+        proc.wait(timeout=60)
     for figures in rounds:
         _assert_clean(figures)
     print(f"server RSS after each round (KiB): {memory}")
