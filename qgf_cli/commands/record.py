@@ -79,7 +79,10 @@ def command(
     from qgf_core.errors import QGFError
     from qgf_core.paths import raw_dir, resolve_critic
     from qgf_core.rollouts.command import RecordRequest, default_condition, record
+    from qgf_core.rollouts.recorder import RecordConfig
 
+    # Counts and the clock are refused here, before any model, dataset or server is touched.
+    RecordConfig(episodes=episodes, replan_every=replan_every, timeout_s=timeout_s, scene_repeats=scene_repeats, workers=workers)
     console = Console(stderr=True)
     critic_dir = resolve_critic(critic, data_dir, say=lambda text: console.print(f"[yellow]{text}[/yellow]"))
     if server is not None and critic is not None:
@@ -94,7 +97,9 @@ def command(
     shown = condition or ("served" if server is not None else default_condition(critic_dir, guidance.to_dict()))
     name = name or (out.name if out is not None else default_name(shown))
     root = out if out is not None else raw_dir(data_dir) / name
-    if resume and not root.exists():
+    from qgf_core.rollouts.recovery import staging_dir
+
+    if resume and not root.exists() and not staging_dir(root).exists():  # a staged first episode is resumed from
         raise QGFError(f"--resume was given but {root} does not exist; leave --resume out to start a new dataset.")
 
     remote_source = None

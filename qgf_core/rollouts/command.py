@@ -306,9 +306,10 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         )
         if request.resume:  # settings first: a mismatch is named by its option before the dataset is opened
             session = resume_session(request.root, session, request.seed)
-        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume)
+        writer = RolloutWriter(request.root, features, fps=FPS, robot_type=robot_type, resume=request.resume,
+                               stage_first_episode=not request.resume)
         if not request.resume:
-            write_session(request.root, session)  # a session file from the start, so --resume works after a kill
+            write_session(writer.root, session)  # a session file from the start (in the staged directory until episode 0)
         with progress(console) as bar:
             task = bar.add_task(f"record {request.root.name}", total=config.episodes, info="0 successes")
 

@@ -17,6 +17,7 @@ episode in progress and leaves the dataset readable.
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import threading
 import time
@@ -62,8 +63,9 @@ class RecordConfig:
             raise QGFError(f"--episodes must be at least 1 (got {self.episodes}).")
         if not 1 <= self.replan_every <= 50:
             raise QGFError(f"--replan-every must be between 1 and 50 actions of a 50-step chunk (got {self.replan_every}).")
-        if self.timeout_s <= 0:
-            raise QGFError(f"--timeout-s must be positive (got {self.timeout_s:g}).")
+        # NaN passed `<= 0` and crashed the simulator's step count; 1e-9 gave a one-step "timeout" episode.
+        if not (isinstance(self.timeout_s, (int, float)) and math.isfinite(self.timeout_s) and self.timeout_s >= 1 / self.fps):
+            raise QGFError(f"--timeout-s must be a finite number of seconds, at least one control step (1/{self.fps} s); got {self.timeout_s:g}.")
         if self.batch < 1:
             raise QGFError(f"--batch must be at least 1 (got {self.batch}).")
         if self.frames not in FRAME_MODES:
@@ -336,6 +338,9 @@ def save_episode(root: Path, writer, session: Session, result: EpisodeResult, se
         )
         session.episodes.append(record)
         write_session(root, session)
+        publish = getattr(writer, "publish_first_episode", None)  # a staged new recording takes its name now
+        if publish is not None:
+            publish()
     return record
 
 
@@ -372,11 +377,10 @@ def record_session(
     simulators (the command chooses; this module does not import the pool). The episodes are seeded
     like the serial loop, so the dataset is the same.
     """
-    root = writer.root
     figures = SessionProgress()
 
     def finished(result: EpisodeResult, seed: int | None) -> None:
-        save_episode(root, writer, session, result, seed)
+        save_episode(writer.root, writer, session, result, seed)  # writer.root: staged until the first episode
         figures.done += 1
         figures.successes += result.outcome == "success"
         figures.steps += result.steps
