@@ -52,7 +52,9 @@ def command(
     robot_config: Annotated[Optional[Path], typer.Option("--robot-config", help="A lerobot RobotConfig file (json/yaml, as lerobot-record uses) to record on a robot instead of the simulator.", show_default=False)] = None,
     server: Annotated[Optional[str], typer.Option("--server", help="Get chunks from a `qgf serve` server at HOST:PORT instead of running the policy here.", show_default=False)] = None,
     video: Annotated[Optional[bool], typer.Option("--video/--no-video", help="Store cameras as videos (default: images in the simulator, videos on a robot).", show_default=False)] = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Simulator: run episodes in this many processes (one per core); episodes are still seeded and written in order.")] = 1,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, help="Simulator: run episodes in this many processes (one per core); episodes are still seeded and written in order. With --ray: this many Ray actors (default: one per CPU of the Ray instance).", show_default=False)] = None,
+    ray: Annotated[bool, typer.Option("--ray", help="Simulator: run whole episodes (units of --batch) on Ray actors, one CPU each, on a local Ray instance started for this run (or $RAY_ADDRESS's cluster); this process writes them in seed order, as with --workers, and re-runs the episodes of an actor that died. Needs `pip install qgf[ray]`.")] = False,
+    ray_address: Annotated[Optional[str], typer.Option("--ray-address", help="With --ray (implied): the Ray cluster to run on (auto: the one `ray start` started on this machine; HOST:PORT; ray://HOST:PORT). Its nodes need qgf installed and --policy / --critic at the same paths.", show_default=False)] = None,
     scene_repeats: Annotated[int, typer.Option("--scene-repeats", min=1, help="Simulator: K consecutive episodes share a scene, each with its own sampler noise (contrast for critic data).")] = 1,
     frames: Annotated[FrameMode, typer.Option("--frames", help="What the dataset stores: all (every frame, for training and viewing; the default) or decisions (only the frames where the policy produced a chunk: what `qgf align` reads; the simulator then renders only those, about 3x the episodes per core).")] = FrameMode.all,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Simulator: episodes in flight per process (per worker with --workers); when they wait for chunks together the policy answers them in one batched call. Each episode keeps its own sampler noise.")] = 1,
@@ -77,6 +79,8 @@ def command(
     Example: qgf record --episodes 400 --critic shipped --best-of-n 64 --beta 2 --workers 2 --seed 101400
 
     Example: qgf record --episodes 400 --frames decisions --batch 4 --workers 2 --seed 200000   (an evaluation campaign)
+
+    Example: qgf record --episodes 4000 --frames decisions --batch 4 --ray-address auto --seed 200000   (on the Ray cluster `ray start --head` started)
     """
     from rich.console import Console
 
@@ -114,6 +118,7 @@ def command(
         image_size=image_size, resume=resume, device=device, robot_config=robot_config, server=server, video=video,
         outcome_from=outcome_from.split(",") if outcome_from else None,
         workers=workers, scene_repeats=scene_repeats, noise_scale=noise_scale, remote_source=remote_source, frames=frames.value, batch=batch,
+        ray=ray, ray_address=ray_address,
     )
     figures = record(request, console=console)
     rate = f"{figures.successes}/{figures.done}"

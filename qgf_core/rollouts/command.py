@@ -1,6 +1,6 @@
 """`qgf record` end to end: resolve what was asked (policy or server, critic, robot or simulator), open
 the dataset and the session (checked against the stored one with --resume), and run the episode loop
-of `recorder.py` (or its worker pool, `parallel.py`) behind a progress bar.
+of `recorder.py` (or its worker pool, `parallel.py`, or Ray actors, `ray_backend.py`) behind a progress bar.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any, Callable
 from qgf_core.errors import QGFError
 from qgf_core.rollouts.dataset import FPS
 from qgf_core.rollouts.parallel import record_parallel
+from qgf_core.rollouts.ray_backend import import_ray, record_ray
 from qgf_core.rollouts.recorder import RecordConfig, SessionProgress, SimEmbodiment, episode_seed, record_batched, record_session
 from qgf_core.rollouts.session import EpisodeRecord, Session, write_session
 from qgf_core.sim.configuration_sim import ACTION_NAMES as SIM_ACTION_NAMES  # one spelling, in the sim layer
@@ -104,7 +105,9 @@ class RecordRequest:
     robot_config: Path | None = None  # lerobot RobotConfig file: record on that robot
     server: str | None = None  # HOST:PORT of `qgf serve`: chunks come from there
     video: bool | None = None  # cameras as videos (None: images in sim, videos on a robot)
-    workers: int = 1  # simulator: parallel episode processes (episodes still seeded and written in order)
+    workers: int | None = None  # simulator: episode processes (None: 1), episodes still seeded and written in order; with ray: actors (None: one per CPU)
+    ray: bool = False  # simulator: episodes on Ray actors (a local instance, or the cluster at ray_address)
+    ray_address: str | None = None  # with ray: the cluster to connect to (auto, HOST:PORT, ray://HOST:PORT)
     scene_repeats: int = 1  # simulator: K consecutive episodes share a scene (each its own sampler noise)
     noise_scale: float = 1.0  # multiply the sampler's initial noise (exploration for critic data; 1: stock)
     frames: str = "all"  # "all": store every frame; "decisions": only the frames where a chunk was produced
@@ -263,11 +266,17 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
     if request.resume and seed is None:
         seed = read_session(request.root).seed
     seed = 0 if seed is None else int(seed)
-    parallel = request.workers > 1 and request.robot_config is None and request.server is None
+    use_ray = request.ray or request.ray_address is not None
+    if use_ray and (request.robot_config is not None or request.server is not None):
+        raise QGFError("--ray runs simulator episodes against the in-process policy; leave it out with --robot-config or --server.")
+    if use_ray:
+        import_ray()  # its one sentence before any model loads
+    workers = request.workers or 1
+    parallel = not use_ray and workers > 1 and request.robot_config is None and request.server is None
     if request.batch > 1 and (request.robot_config is not None or request.server is not None):
         raise QGFError("--batch runs several simulator episodes against the in-process policy; leave it out with --robot-config or --server.")
     config = RecordConfig(episodes=request.episodes, seed=seed, replan_every=request.replan_every, timeout_s=request.timeout_s,
-                          scene_repeats=request.scene_repeats, workers=request.workers if parallel else 1, frames=request.frames,
+                          scene_repeats=request.scene_repeats, workers=workers if parallel else 1, frames=request.frames,
                           batch=request.batch)
     if request.noise_scale != 1.0 and request.server is not None:
         raise QGFError("--noise-scale applies to the in-process sampler; leave it out with --server.")
@@ -275,12 +284,13 @@ def record(request: RecordRequest, console=None) -> SessionProgress:
         raise QGFError(f"--noise-scale must be a positive number (got {request.noise_scale}).")
     source, policy_id, critic_id, guidance, policy_cameras = _chunk_source(request, seed)
     embodiment, features, robot_type = _embodiment(request, request.video)
-    run_episodes = None  # the serial loop of recorder.record_session, or the worker pool of parallel.py
-    if parallel:
+    run_episodes = None  # the serial loop of recorder.record_session, the worker pool of parallel.py, or Ray actors
+    if parallel or use_ray:
         factory = SimEpisodeFactory(policy=request.policy, critic_dir=request.critic_dir, guidance=guidance, device=request.device,
                                     seed=seed, noise_scale=request.noise_scale, image_size=request.image_size,
                                     distractor=request.distractor, timeout_s=request.timeout_s)
-        run_episodes = functools.partial(record_parallel, factory=factory)
+        run_episodes = (functools.partial(record_ray, factory=factory, address=request.ray_address, actors=request.workers if use_ray else None)
+                        if use_ray else functools.partial(record_parallel, factory=factory))
     elif config.batch > 1:
         run_episodes = functools.partial(record_batched, embodiment=embodiment, source=source,
                                          embodiment_factory=lambda: _embodiment(request, request.video)[0])

@@ -46,16 +46,37 @@ def _worker_episodes(jobs: list[tuple[int, int, int]], config: RecordConfig) -> 
     return out
 
 
+def episode_groups(writer, config: RecordConfig) -> tuple[int, list[tuple[int, int, int]], list[list[tuple[int, int, int]]]]:
+    """(first episode index, its jobs (index, scene seed, noise seed), those jobs in units of work): the
+    episodes after those the dataset holds, seeded as the serial loop seeds them; a worker's unit of work
+    is `batch` consecutive episodes (run in lockstep there with --batch), else one."""
+    first = writer.num_episodes
+    jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i))
+            for i in range(first, first + config.episodes)]
+    return first, jobs, [jobs[g : g + config.batch] for g in range(0, len(jobs), config.batch)]
+
+
+def write_group(writer, episodes: list[tuple[int, list[dict], EpisodeResult]], jobs: list[tuple[int, int, int]], first: int,
+                finished: Callable[[EpisodeResult, int | None], None]) -> None:
+    """Write a unit of work's episodes, which must be the next ones the dataset expects (only this process writes)."""
+    for index, frames, result in episodes:
+        if index != writer.num_episodes:
+            raise QGFError(f"Episode {index} came back out of order (the dataset holds {writer.num_episodes}); nothing after it was written.")
+        try:
+            for frame in frames:
+                writer.add_frame(frame)
+        except BaseException:
+            writer.discard_episode()
+            raise
+        finished(result, jobs[index - first][1])
+
+
 def record_parallel(writer, config: RecordConfig, factory, finished: Callable[[EpisodeResult, int | None], None]) -> None:
     """Episodes in `config.workers` processes (spawned: no inherited rendering context or torch threads),
     each seeded exactly as the serial loop seeds it, and written here strictly in episode order."""
     import multiprocessing as mp
 
-    first = writer.num_episodes
-    jobs = [(i, episode_seed(config.seed, i, config.scene_repeats), noise_seed(config.seed, i))
-            for i in range(first, first + config.episodes)]
-    # A worker's unit of work: `batch` consecutive episodes (run in lockstep there with --batch), else one.
-    groups = [jobs[g : g + config.batch] for g in range(0, len(jobs), config.batch)]
+    first, jobs, groups = episode_groups(writer, config)
     ctx = mp.get_context("spawn")
     workers = min(config.workers, len(groups))
     pool = ctx.Pool(processes=workers, initializer=_worker_start, initargs=(factory, config.batch))
@@ -74,16 +95,7 @@ def record_parallel(writer, config: RecordConfig, factory, finished: Callable[[E
         while in_flight:
             episodes = in_flight.popleft().get()  # in order, while later ones run
             submit()
-            for index, frames, result in episodes:
-                if index != writer.num_episodes:
-                    raise QGFError(f"Episode {index} came back out of order (the dataset holds {writer.num_episodes}); nothing after it was written.")
-                try:
-                    for frame in frames:
-                        writer.add_frame(frame)
-                except BaseException:
-                    writer.discard_episode()
-                    raise
-                finished(result, jobs[index - first][1])
+            write_group(writer, episodes, jobs, first, finished)
         pool.close()
     except BaseException:
         pool.terminate()  # unfinished episodes are dropped; every written one stays

@@ -1,0 +1,120 @@
+"""`qgf record --ray`: whole episodes on Ray actors (one machine or a cluster), written here in order.
+
+Each actor is one process with one CPU that builds its simulator(s) and chunk source once
+(`command.SimEpisodeFactory`) and runs units of `batch` consecutive episodes exactly as a `--workers`
+process does (`parallel._worker_episodes`: the same scene and noise seeds), returning their frames.
+This process, the only writer, writes them to the one LeRobotDataset strictly in episode order, with
+at most 2 units per actor submitted and not yet written (as `--workers` bounds its pool).
+
+A killed actor (its process, or its node) loses no finished episode and writes none twice: nothing an
+actor holds is written until it returns, Ray restarts the actor (its factory builds again) and re-runs
+the units it had not returned, and the seeds make the re-run the same episodes. Ray is optional
+(`pip install qgf[ray]`) and imported only here, only when asked for.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable
+
+from qgf_core.errors import QGFError
+from qgf_core.rollouts.parallel import _worker_episodes, _worker_start, episode_groups, write_group
+from qgf_core.rollouts.recorder import EpisodeResult, RecordConfig
+
+RESTARTS = 4  # times Ray restarts one actor (and retries the units it held) before the run stops
+ACTOR_NAME = "qgf-record-"  # actors are named qgf-record-<k> in this driver's namespace
+
+
+def import_ray():
+    """The `ray` module, or one sentence saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise QGFError("--ray needs Ray, which is not installed: pip install qgf[ray] (or uv sync --extra ray).") from None
+    return ray
+
+
+def connect(address: str | None) -> bool:
+    """Connect this process to Ray: the instance already initialised here, else `address` (a cluster:
+    auto, HOST:PORT or ray://HOST:PORT), else $RAY_ADDRESS, else a new local instance with this
+    machine's CPUs. True when this call started the connection (the caller shuts it down)."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return False
+    target = address or os.environ.get("RAY_ADDRESS") or "local"
+    try:
+        # Actors' output stays in Ray's session logs: the progress bar is this process's.
+        ray.init(address=target, log_to_driver=False, logging_level="warning",
+                 **({"include_dashboard": False} if target == "local" else {}))
+    except ConnectionError as exc:
+        raise QGFError(f"No Ray cluster at {target!r} ({exc}); start one with `ray start --head`, or leave --ray-address out for a local instance.") from None
+    return True
+
+
+class EpisodeActor:
+    """One Ray actor: a `--workers` process's state (simulators, chunk source), built once."""
+
+    def __init__(self, factory, batch: int):
+        _worker_start(factory, batch)
+
+    def run(self, jobs: list[tuple[int, int, int]], config: RecordConfig) -> list[tuple[int, list[dict], EpisodeResult]]:
+        return _worker_episodes(jobs, config)
+
+    def pid(self) -> int:  # answered from its own concurrency group, even while `run` is busy
+        return os.getpid()
+
+
+def record_ray(writer, config: RecordConfig, finished: Callable[[EpisodeResult, int | None], None], *, factory,
+               address: str | None = None, actors: int | None = None) -> None:
+    """Episodes on `actors` Ray actors (default: one per CPU of the cluster), seeded as the serial loop
+    seeds them and written here strictly in episode order (a `run_episodes` for `record_session`)."""
+    ray = import_ray()
+    first, jobs, groups = episode_groups(writer, config)
+    if not groups:
+        return
+    started = connect(address)
+    pool: list[Any] = []
+    try:
+        count = min(actors or max(1, int(ray.cluster_resources().get("CPU", 1))), len(groups))
+        remote = ray.remote(num_cpus=1, max_restarts=RESTARTS, max_task_retries=RESTARTS,
+                            concurrency_groups={"info": 1})(EpisodeActor)
+        pool = [remote.options(name=f"{ACTOR_NAME}{k}").remote(factory, config.batch) for k in range(count)]
+        _drive(ray, pool, groups, config, lambda episodes: write_group(writer, episodes, jobs, first, finished))
+    finally:
+        for actor in pool:  # unfinished units are dropped; every written episode stays
+            ray.kill(actor, no_restart=True)
+        if started:
+            ray.shutdown()
+
+
+def _drive(ray, pool: list, groups: list, config: RecordConfig, write: Callable[[list], None]) -> None:
+    """Keep every actor busy (2 units queued on each, the next one waiting while it runs the first),
+    with at most 2 units per actor between the oldest unwritten one and the newest submitted, and
+    write each unit once it and all before it have returned."""
+    window = 2 * len(pool)
+    load = {k: 0 for k in range(len(pool))}
+    pending: dict[Any, tuple[int, int]] = {}  # object ref -> (unit, actor)
+    done: dict[int, list] = {}
+    head = submitted = 0
+    while head < len(groups):
+        while submitted < min(head + window, len(groups)) and min(load.values()) < 2:
+            k = min(load, key=load.get)
+            pending[pool[k].run.remote(groups[submitted], config)] = (submitted, k)
+            load[k] += 1
+            submitted += 1
+        if head in done:
+            write(done.pop(head))
+            head += 1
+            continue
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            unit, k = pending.pop(ref)
+            load[k] -= 1
+            try:
+                done[unit] = ray.get(ref)
+            except ray.exceptions.RayActorError as exc:
+                indices = [job[0] for job in groups[unit]]
+                raise QGFError(
+                    f"Ray actor {k} died running episodes {indices[0]}-{indices[-1]} and could not be restarted "
+                    f"({RESTARTS} restarts; {str(exc).splitlines()[0]}); every episode before them is saved: --resume continues."
+                ) from None
