@@ -15,6 +15,8 @@ the units it had not returned, and the seeds make the re-run the same episodes. 
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from typing import Any, Callable
 
 from qgf_core.errors import QGFError
@@ -42,12 +44,17 @@ def connect(address: str | None) -> bool:
     if ray.is_initialized():
         return False
     target = address or os.environ.get("RAY_ADDRESS") or "local"
+    main = threading.current_thread() is threading.main_thread()
+    sigterm = signal.getsignal(signal.SIGTERM) if main else None
     try:
         # Actors' output stays in Ray's session logs: the progress bar is this process's.
         ray.init(address=target, log_to_driver=False, logging_level="warning",
                  **({"include_dashboard": False} if target == "local" else {}))
     except ConnectionError as exc:
         raise QGFError(f"No Ray cluster at {target!r} ({exc}); start one with `ray start --head`, or leave --ray-address out for a local instance.") from None
+    finally:
+        if main:  # ray.init makes SIGTERM exit at once; `kill PID` stops a recording like Ctrl-C (recorder.sigterm_as_interrupt)
+            signal.signal(signal.SIGTERM, sigterm)
     return True
 
 
@@ -113,7 +120,11 @@ def _drive(ray, pool: list, groups: list, config: RecordConfig, write: Callable[
             try:
                 done[unit] = ray.get(ref)
             except ray.exceptions.RayActorError as exc:
-                indices = [job[0] for job in groups[unit]]
+                indices, text = [job[0] for job in groups[unit]], str(exc)
+                if "creation task" in text:  # its factory raised: no restart helps
+                    cause = [line.strip() for line in text.splitlines() if line.strip()][-1]
+                    raise QGFError(f"Ray actor {k} could not build its simulator and policy ({cause}); every node needs qgf "
+                                   "installed and the --policy / --critic paths this machine has.") from None
                 raise QGFError(
                     f"Ray actor {k} died running episodes {indices[0]}-{indices[-1]} and could not be restarted "
                     f"({RESTARTS} restarts; {str(exc).splitlines()[0]}); every episode before them is saved: --resume continues."
