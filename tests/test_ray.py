@@ -1,4 +1,4 @@
-"""`qgf record --ray` on a local Ray instance this module starts (the machine's 2 CPUs).
+"""`qgf record --ray` and `qgf probe --ray` on a local Ray instance this module starts (the machine's 2 CPUs).
 
 The same seeds as the serial path (the tiny SmolVLA, 3 s episodes replanned every 20 actions, decision
 frames only): the same episodes in seed order, `--resume` goes on with the next seed, and an actor
@@ -97,6 +97,23 @@ def test_a_killed_ray_worker_loses_and_duplicates_no_episode(ray_instance, seria
     killer.join(timeout=60)
     assert killed and killed["written"] < EPISODES, killed  # killed while episodes were still to come
     same_episodes(root, serial)
+
+
+def test_probe_through_ray_gives_the_in_process_numbers(ray_instance, tiny_policy_dir, tmp_path):
+    """`qgf probe --ray`: whole states on two actors, the same outcomes, Q-free statistics and chunks as one process."""
+    from qgf_core.probe.configuration_probe import ProbeConfig
+    from qgf_core.probe.probe import run_probe
+
+    config = ProbeConfig(states=2, chunks=2, rollouts=1, seed=300000, timeout_s=TIMEOUT_S, replan_every=REPLAN, device="cpu",
+                         policy=str(tiny_policy_dir))
+    here = run_probe(config, tmp_path / "here.json")
+    out = tmp_path / "ray.json"
+    result = qgf("probe", "--data-dir", tmp_path, "--states", 2, "--chunks", 2, "--rollouts", 1, "--timeout-s", f"{TIMEOUT_S:g}",
+                 "--replan-every", REPLAN, "--policy", tiny_policy_dir, "--device", "cpu", "--out", out, "--ray")
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    strip = lambda s: {k: v for k, v in s.items() if "wall" not in k}  # noqa: E731
+    assert [strip(s) for s in json.loads(out.read_text())["states"]] == [strip(s) for s in here["states"]]
+    assert json.loads(out.read_text())["complete"]
 
 
 def test_ray_not_installed_is_one_sentence(tiny_policy_dir, tmp_path, monkeypatch):

@@ -33,7 +33,9 @@ def command(
     timeout_s: Annotated[Optional[float], typer.Option("--timeout-s", help="Episode clock limit in seconds (default: the session's, or 180 for fresh episodes).", show_default=False)] = None,
     policy: PolicyOpt = None,
     critic: CriticOpt = None,
-    workers: Annotated[Optional[int], typer.Option("--workers", "-j", help="Processes, each probing whole states (default: one per core).", show_default=False)] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", "-j", min=1, help="Processes, each probing whole states (default: one per core). With --ray: this many Ray actors (default: one per CPU of the Ray instance).", show_default=False)] = None,
+    ray: Annotated[bool, typer.Option("--ray", help="Probe whole states on Ray actors, one CPU each, on a local Ray instance started for this run (or $RAY_ADDRESS's cluster); the same numbers as in one process. Needs `pip install qgf[ray]`.")] = False,
+    ray_address: Annotated[Optional[str], typer.Option("--ray-address", help="With --ray (implied): the Ray cluster to run on (auto: the one `ray start` started on this machine; HOST:PORT; ray://HOST:PORT). Its nodes need qgf installed and --policy / --critic / the session at the same paths.", show_default=False)] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Result JSON, written after every state; rerun the same command to resume (default: data/probes/<source>.json).", show_default=False)] = None,
     truth: Annotated[Optional[Path], typer.Option("--truth", help="Rescore: a finished probe JSON whose outcomes score --critic again (same states and chunks, no rollouts; its other settings are used).", show_default=False)] = None,
     distractor: Annotated[bool, typer.Option("--distractor", help="Fresh episodes: put the tape-measure distractor into the scene.")] = False,
@@ -53,6 +55,8 @@ def command(
     Example: [bold]qgf probe heldout-run --critic latest --out probe.json[/bold]
 
     Example: [bold]qgf probe --truth probe.json --critic my-critic[/bold]  (another critic against the same truth, in seconds)
+
+    Example: [bold]qgf probe --states 200 --critic latest --ray-address auto[/bold]  (on the Ray cluster `ray start --head` started)
     """
     import sys
 
@@ -71,12 +75,19 @@ def command(
         if not session_dir.is_dir():
             raise QGFError(f"Session {session} not found (looked for {session_dir} and {raw_dir(data_dir) / session}); name a directory written by `qgf record`.")
     critic_dir = resolve_critic(critic, data_dir)
+    use_ray = ray or ray_address is not None
+    if use_ray and truth is not None:
+        raise QGFError("--truth rescores in this process (no rollouts); leave --ray out with it.")
+    if use_ray:
+        from qgf_core.rollouts.ray_backend import import_ray
+
+        import_ray()  # its one sentence before anything loads
     if truth is not None:
         _rescore(truth, critic_dir, out, device, console)
         return
     config = ProbeConfig(
         session=session_dir, states=states, chunks=chunks, rollouts=rollouts, seed=seed, at=at, replan_every=replan_every,
-        timeout_s=timeout_s, policy=policy, critic=critic_dir, workers=workers or _default_workers(), device=device,
+        timeout_s=timeout_s, policy=policy, critic=critic_dir, workers=1 if use_ray else workers or _default_workers(), device=device,
         image_size=image_size, distractor=distractor,
     )
     if out is None:
@@ -104,7 +115,7 @@ def command(
                        info=f"{f['rollouts_done']}/{f['rollouts_total']} rollouts, {f['rollouts_per_s']:.2f} rollouts/s"
                        + (f", {f['resumed']} states resumed" if f["resumed"] else ""))
 
-        payload = run_probe(config, out, on_progress=on_progress)
+        payload = run_probe(config, out, on_progress=on_progress, ray=use_ray, ray_address=ray_address, ray_actors=workers)
     stdout = Console(width=None if sys.stdout.isatty() else 160)
     for renderable in table_renderables(payload):
         stdout.print(renderable)

@@ -475,6 +475,19 @@ def _probe_in_worker(spec: dict) -> dict:
     return _WORKER.probe(spec, tick=lambda: _TICKS.put(spec["index"]))
 
 
+class ProbeActor:
+    """One Ray actor of `qgf probe --ray`: a worker's Prober (policy, critic, simulator), built once."""
+
+    def __init__(self, config: ProbeConfig, setup: Setup):
+        _init_worker(config, setup, None)
+
+    def probe(self, spec: dict) -> dict:
+        return _WORKER.probe(spec, tick=lambda: None)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
 def identities(config: ProbeConfig) -> tuple[dict, dict | None]:
     """(policy identity, critic identity or None) without loading the models."""
     from qgf_core.policy.loading import policy_identity, shipped_policy_dir
@@ -494,8 +507,11 @@ def identities(config: ProbeConfig) -> tuple[dict, dict | None]:
 
 
 def run_probe(config: ProbeConfig, out: Path, on_progress: Callable[[dict], None] | None = None,
-              prober: Prober | None = None) -> dict:
+              prober: Prober | None = None, ray: bool = False, ray_address: str | None = None, ray_actors: int | None = None) -> dict:
     """Probe every planned state not already in `out`; writes `out` after each state; returns the payload.
+
+    `ray` (or `ray_address`): whole states on `ray_actors` Ray actors (default: one per CPU of the
+    instance; `qgf_core.rollouts.ray_backend`), the same numbers as in process.
 
     on_progress({"states_done", "states_total", "rollouts_done", "rollouts_total", "rollouts_per_s"}) is
     called after every rollout (and every state). `prober` reuses a loaded one (workers = 1 only).
@@ -536,7 +552,10 @@ def run_probe(config: ProbeConfig, out: Path, on_progress: Callable[[dict], None
             on_progress(figures)
 
     workers = min(config.workers, max(1, len(todo)))
-    if workers <= 1:
+    if (ray or ray_address is not None) and todo:
+        t0 = time.perf_counter()
+        _run_ray(config, setup, todo, ray_address, ray_actors, tick, finished)
+    elif workers <= 1:
         own = prober is None
         prober = prober or Prober(config, setup)
         t0 = time.perf_counter()
@@ -617,6 +636,19 @@ def rescore_probe(truth: Path, critic: Path, out: Path, *, device: str = "cpu",
     payload["rescored_from"] = str(truth)
     write_json_atomic(Path(out), payload)
     return payload
+
+
+def _run_ray(config, setup, todo, address, actors, tick, finished) -> None:
+    from qgf_core.rollouts.ray_backend import run_on_actors
+
+    def write(record: dict) -> None:
+        for _ in range(config.chunks * config.rollouts):  # an actor's rollouts are counted when its state returns
+            tick()
+        finished(record)
+
+    run_on_actors(ProbeActor, (config, setup), todo, lambda actor, spec: actor.probe.remote(spec), write,
+                  address=address, actors=actors, what=lambda spec: f"state {spec['index']}",
+                  again="rerun the same command to resume", name="qgf-probe-")
 
 
 def _run_pool(config, setup, todo, workers, tick, finished) -> None:

@@ -24,7 +24,7 @@ from qgf_core.rollouts.parallel import _worker_episodes, _worker_start, episode_
 from qgf_core.rollouts.recorder import EpisodeResult, RecordConfig
 
 RESTARTS = 4  # times Ray restarts one actor (and retries the units it held) before the run stops
-ACTOR_NAME = "qgf-record-"  # actors are named qgf-record-<k> in this driver's namespace
+ACTOR_NAME = "qgf-record-"  # `qgf record`'s actors are named qgf-record-<k> in this driver's namespace
 
 
 def import_ray():
@@ -75,38 +75,52 @@ def record_ray(writer, config: RecordConfig, finished: Callable[[EpisodeResult, 
                address: str | None = None, actors: int | None = None) -> None:
     """Episodes on `actors` Ray actors (default: one per CPU of the cluster), seeded as the serial loop
     seeds them and written here strictly in episode order (a `run_episodes` for `record_session`)."""
-    ray = import_ray()
     first, jobs, groups = episode_groups(writer, config)
-    if not groups:
+    run_on_actors(EpisodeActor, (factory, config.batch), groups, lambda actor, group: actor.run.remote(group, config),
+                  lambda episodes: write_group(writer, episodes, jobs, first, finished),
+                  address=address, actors=actors, what=lambda group: f"episodes {group[0][0]}-{group[-1][0]}",
+                  again="--resume continues")
+
+
+def run_on_actors(actor_class, init_args: tuple, units: list, call: Callable[[Any, Any], Any], write: Callable[[Any], None], *,
+                  address: str | None, actors: int | None, what: Callable[[Any], str], again: str, name: str = ACTOR_NAME) -> None:
+    """Run `call(actor, unit)` for every unit on `actors` Ray actors of `actor_class(*init_args)` (default:
+    one per CPU of the cluster, one CPU each, named `name`<k>), and `write(result)` each unit's result
+    here in the units' order. An actor that dies is restarted (up to RESTARTS times) and the units it had
+    not returned run again; `what(unit)` names a unit, and `again` how to go on, in the sentence when
+    that is not enough."""
+    ray = import_ray()
+    if not units:
         return
     started = connect(address)
     pool: list[Any] = []
     try:
-        count = min(actors or max(1, int(ray.cluster_resources().get("CPU", 1))), len(groups))
+        count = min(actors or max(1, int(ray.cluster_resources().get("CPU", 1))), len(units))
         remote = ray.remote(num_cpus=1, max_restarts=RESTARTS, max_task_retries=RESTARTS,
-                            concurrency_groups={"info": 1})(EpisodeActor)
-        pool = [remote.options(name=f"{ACTOR_NAME}{k}").remote(factory, config.batch) for k in range(count)]
-        _drive(ray, pool, groups, config, lambda episodes: write_group(writer, episodes, jobs, first, finished))
+                            concurrency_groups={"info": 1})(actor_class)
+        pool = [remote.options(name=f"{name}{k}").remote(*init_args) for k in range(count)]
+        _drive(ray, pool, units, call, write, what, again)
     finally:
-        for actor in pool:  # unfinished units are dropped; every written episode stays
+        for actor in pool:  # unfinished units are dropped; every written one stays
             ray.kill(actor, no_restart=True)
         if started:
             ray.shutdown()
 
 
-def _drive(ray, pool: list, groups: list, config: RecordConfig, write: Callable[[list], None]) -> None:
+def _drive(ray, pool: list, units: list, call: Callable[[Any, Any], Any], write: Callable[[Any], None],
+           what: Callable[[Any], str], again: str) -> None:
     """Keep every actor busy (2 units queued on each, the next one waiting while it runs the first),
     with at most 2 units per actor between the oldest unwritten one and the newest submitted, and
     write each unit once it and all before it have returned."""
     window = 2 * len(pool)
     load = {k: 0 for k in range(len(pool))}
     pending: dict[Any, tuple[int, int]] = {}  # object ref -> (unit, actor)
-    done: dict[int, list] = {}
+    done: dict[int, Any] = {}
     head = submitted = 0
-    while head < len(groups):
-        while submitted < min(head + window, len(groups)) and min(load.values()) < 2:
+    while head < len(units):
+        while submitted < min(head + window, len(units)) and min(load.values()) < 2:
             k = min(load, key=load.get)
-            pending[pool[k].run.remote(groups[submitted], config)] = (submitted, k)
+            pending[call(pool[k], units[submitted])] = (submitted, k)
             load[k] += 1
             submitted += 1
         if head in done:
@@ -120,12 +134,12 @@ def _drive(ray, pool: list, groups: list, config: RecordConfig, write: Callable[
             try:
                 done[unit] = ray.get(ref)
             except ray.exceptions.RayActorError as exc:
-                indices, text = [job[0] for job in groups[unit]], str(exc)
-                if "creation task" in text:  # its factory raised: no restart helps
+                text = str(exc)
+                if "creation task" in text:  # its constructor raised: no restart helps
                     cause = [line.strip() for line in text.splitlines() if line.strip()][-1]
                     raise QGFError(f"Ray actor {k} could not build its simulator and policy ({cause}); every node needs qgf "
                                    "installed and the --policy / --critic paths this machine has.") from None
                 raise QGFError(
-                    f"Ray actor {k} died running episodes {indices[0]}-{indices[-1]} and could not be restarted "
-                    f"({RESTARTS} restarts; {str(exc).splitlines()[0]}); every episode before them is saved: --resume continues."
+                    f"Ray actor {k} died running {what(units[unit])} and could not be restarted "
+                    f"({RESTARTS} restarts; {text.splitlines()[0]}); everything before it is saved: {again}."
                 ) from None
