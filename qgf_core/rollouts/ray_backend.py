@@ -9,7 +9,8 @@ at most 2 units per actor submitted and not yet written (as `--workers` bounds i
 A killed actor (its process, or its node) loses no finished episode and writes none twice: nothing an
 actor holds is written until it returns, Ray restarts the actor (its factory builds again) and re-runs
 the units it had not returned, and the seeds make the re-run the same episodes. Ray is optional
-(`pip install qgf[ray]`) and imported only here, only when asked for.
+(`pip install qgf[ray]`) and imported only here, only when asked for. `qgf probe --ray` runs whole
+states through the same `run_on_actors` (qgf_core/probe/probe.py).
 """
 
 from __future__ import annotations
