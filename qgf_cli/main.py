@@ -78,6 +78,10 @@ def _register() -> None:
 
 _register()
 
+from qgf_cli import help as _help  # noqa: E402  (after the commands are registered: it reflows their docstrings)
+
+_help.install(app)
+
 
 def _caused_by_interrupt(exc: BaseException) -> bool:
     seen = set()

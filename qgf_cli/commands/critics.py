@@ -25,7 +25,9 @@ def command(
     ] = None,
     data_dir: DataDirOpt = None,
 ) -> None:
-    """List the critics side by side: created, policy, selected epoch/step, validation TD loss, and every figure
+    """List the critics side by side with their quality figures, newest first.
+
+    Created, policy, selected epoch/step, validation TD loss, and every figure
     `qgf train` measured on the validation episodes (AUROC, calibration, action spread, ...); "–" where a critic
     has none. Unfinished ones (no weights, no config.json, or a run still training) are marked.
 

@@ -24,7 +24,7 @@ def command(
     ] = None,
     copy: Annotated[bool, typer.Option("--copy", help="Copy the SmolVLA and the critic into the folder (self-contained; named relatively).")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Write into a folder that is not empty.")] = False,
-    replan_every: Annotated[int, typer.Option("--replan-every", help="Actions executed per 50-step chunk (lerobot's n_action_steps; default: the SmolVLA's).")] = 0,
+    replan_every: Annotated[int, typer.Option("--replan-every", help="Actions executed per 50-step chunk (lerobot's n_action_steps; default: the SmolVLA's).", show_default=False)] = 0,
     noise_seed: Annotated[
         Optional[int], typer.Option("--noise-seed", help="Reset the sampler noise to this seed at each episode start (default: torch's global RNG, as stock SmolVLA).", show_default=False)
     ] = None,

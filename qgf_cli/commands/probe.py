@@ -41,7 +41,9 @@ def command(
     device: DeviceOpt = "auto",
     data_dir: DataDirOpt = None,
 ) -> None:
-    """Ground truth for chunk choice, only a simulator gives it: from states of held-out episodes, restore the exact
+    """Ground truth for chunk choice from restored simulator states: does the critic rank chunks?
+
+    Only a simulator gives it: from states of held-out episodes, restore the exact
     MuJoCo state, draw N chunks from the frozen sampler, roll each out K times and estimate each chunk's true
     success probability p.
 

@@ -30,7 +30,9 @@ def command(
     ] = None,
     data_dir: DataDirOpt = None,
 ) -> None:
-    """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
+    """Tally evaluation episodes by condition: success rates, Wilson intervals, Fisher and McNemar tests.
+
+    Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
     baseline, and McNemar's exact test on episodes paired with the baseline's by seed (same scene and sampler noise),
     with the success-rate difference on those paired seeds (the one to quote when a condition ran on part of the seeds).
 

@@ -1,0 +1,39 @@
+"""Output that fits an 80-column terminal: every command's --help, `qgf report`, `qgf critics`, `qgf train` lines."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from qgf_cli.main import app
+
+COMMANDS = [["record"], ["label"], ["align"], ["extract"], ["train"], ["serve"], ["export"], ["report"], ["probe"],
+            ["critics"], ["demo"], ["doctor"], ["sim"], ["sim", "expert"], ["sim", "snapshot"], ["sim", "train-base"], []]
+
+
+def invoke(*args: str, columns: int = 80):
+    result = CliRunner().invoke(app, list(args), env={"COLUMNS": str(columns), "NO_COLOR": "1", "TERM": "dumb"})
+    return result
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "qgf")
+def test_help_reads_at_80_columns(command):
+    result = invoke(*command, "--help")
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert all(len(line) <= 80 for line in lines), "\n".join(l for l in lines if len(l) > 80)
+    assert "<bool>" not in result.output, "a flag is shown as taking a value"
+    assert "…" not in result.output, "help text or a default was cut"
+    for line in lines:
+        inner = line.strip("│ ").rstrip()
+        if line.startswith("│ ") and inner.startswith("-") and "  " in inner:
+            names = inner.split("  ", 1)[0]
+            assert len(names) <= 34, f"option names take {len(names)} columns, leaving the description too little: {line}"
+
+
+def test_flags_are_shown_as_flags_and_export_replan_default_is_the_policys():
+    out = invoke("export", "--help").output
+    assert "--no-critic  " in out or "--no-critic\n" in out
+    row = next(i for i, line in enumerate(out.splitlines()) if "--replan-every" in line)
+    block = " ".join(out.splitlines()[row:row + 3])
+    assert "default: the SmolVLA's" in block and "[default: 0]" not in block
