@@ -66,7 +66,7 @@ def test_cli_table_markdown_and_json(data):
     from qgf_cli.main import app
 
     runner = CliRunner()
-    table = runner.invoke(app, ["critics", "--data-dir", str(data)])
+    table = runner.invoke(app, ["critics", "--data-dir", str(data), "--wide"])
     assert table.exit_code == 0, table.output
     text = table.output
     for header in ("auroc", "q_terminal_failure", "action_spread", "val TD loss"):
@@ -80,6 +80,12 @@ def test_cli_table_markdown_and_json(data):
     assert old_line.count("–") >= len(QUALITY)  # no quality at all
     assert "1 unfinished" not in text and "2 ready, 2 unfinished" in text
     assert text.index("running") < text.index("│ new") < text.index("│ old")
+
+    compact = runner.invoke(app, ["critics", "--data-dir", str(data)], env={"COLUMNS": "80"})
+    assert compact.exit_code == 0 and all(len(line) <= 80 for line in compact.output.splitlines()), compact.output
+    new_line = next(line for line in compact.output.splitlines() if line.startswith("new "))
+    assert "0.812" in new_line and "-0.031" in new_line and "0.910" in new_line and "action_spread" not in compact.output
+    assert "killed: unfinished: no model.safetensors" in compact.output and " K " in compact.output  # "new" is a 2-member ensemble
 
     md = runner.invoke(app, ["critics", "--data-dir", str(data), "--format", "markdown"])
     assert md.exit_code == 0 and md.output.splitlines()[0].startswith("| critic | created | policy |")

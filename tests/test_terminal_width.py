@@ -37,3 +37,26 @@ def test_flags_are_shown_as_flags_and_export_replan_default_is_the_policys():
     row = next(i for i, line in enumerate(out.splitlines()) if "--replan-every" in line)
     block = " ".join(out.splitlines()[row:row + 3])
     assert "default: the SmolVLA's" in block and "[default: 0]" not in block
+
+
+def test_report_compact_fits_80_columns_and_wide_has_every_column(tmp_path):
+    from test_report import make_seeded
+
+    make_seeded(tmp_path, "frozen", "baseline", ["success"] * 5 + ["timeout"] * 3 + ["failure"] * 2, 100)
+    make_seeded(tmp_path, "guided", "qgf-beta2-best-of-64", ["success"] * 8 + ["failure"] * 2, 100)
+    make_seeded(tmp_path, "other", "best-of-4", ["success"] * 3, 900)  # no seed in common with the baseline
+    compact = invoke("report", "--data-dir", str(tmp_path))
+    assert compact.exit_code == 0, compact.output
+    lines = compact.output.splitlines()
+    assert all(len(line) <= 80 for line in lines), compact.output
+    header = next(line for line in lines if line.startswith("Condition"))
+    assert header.split() == ["Condition", "Success", "95%", "CI", "Timeouts", "Paired", "McNemar", "p"]
+    guided = next(line for line in lines if line.startswith("qgf-beta2-best-of-64"))
+    assert guided.split()[1:6] == ["8/10", "80.0%", "49.0-94.3", "0", "+30.0"]
+    other = next(line for line in lines if line.startswith("best-of-4"))
+    assert other.split()[1:] == ["3/3", "100.0%", "43.9-100.0", "0"]  # nothing paired: blank, never nan
+    assert "nan" not in compact.output.lower() and "on 10 seeds paired with 'baseline': +3/-0" in " ".join(lines)
+
+    wide = invoke("report", "--data-dir", str(tmp_path), "--wide")
+    assert wide.exit_code == 0 and "McNemar 2-sided" in wide.output and "p one-sided" in wide.output
+    assert all("…" not in line for line in wide.output.splitlines())

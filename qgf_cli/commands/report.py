@@ -16,6 +16,7 @@ def command(
     ] = None,
     baseline: Annotated[str, typer.Option("--baseline", help="Reference condition every other condition is compared with.")] = "baseline",
     fmt: Annotated[str, typer.Option("--format", help="Output: table, markdown, csv, json or latex.")] = "table",
+    wide: Annotated[bool, typer.Option("--wide", help="The table with every column (Fisher's tests, failures, durations, pairs, two-sided p) instead of the compact one that fits 80 columns.")] = False,
     plot: Annotated[
         Optional[str],
         typer.Option("--plot", help="Also write a PNG: success rate per condition with its 95% interval, timeouts beside it.", show_default=False),
@@ -39,6 +40,7 @@ def command(
     Unlabelled episodes are counted and named, never dropped; a condition with no episodes still gets a row.
 
     Example: [bold]qgf report --episodes 118-157 --plot report.png[/bold]
+    Example: [bold]qgf report --wide[/bold]   (every column; wider than 80)
     Example: [bold]qgf report data/raw/base data/raw/qgf --baseline baseline --format latex > table.tex[/bold]
     Example: [bold]qgf report --baseline best-of-64-rerank[/bold]   (every condition against re-ranking instead of the frozen policy)
     """
@@ -49,16 +51,10 @@ def command(
         raise QGFError(f"Unknown --format {fmt!r}; use one of: {', '.join(FORMATS)}.")
     report = collect_report(datasets or None, data_dir=data_dir, baseline=baseline, episodes=episodes)
     if fmt == "table":
-        from rich.console import Console
-
+        from qgf_cli.tables import print_fitted
         from qgf_core.report.format import table_renderables
 
-        import sys
-
-        # A pipe gets 80 columns from rich by default, too narrow for ten columns.
-        console = Console(width=None if sys.stdout.isatty() else 160)
-        for renderable in table_renderables(report):
-            console.print(renderable)
+        print_fitted(table_renderables(report, wide=wide), wide=wide)
     else:
         typer.echo(render(report, fmt), nl=False)
     if plot:

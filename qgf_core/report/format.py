@@ -216,28 +216,76 @@ def to_latex(report: Report) -> str:
     return "\n".join(lines) + "\n"
 
 
-def table_renderables(report: Report) -> list:
-    """Rich renderables for the terminal: the table, then the notes."""
+# The compact terminal table (`qgf report` without --wide): what to quote, in 80 columns. Every other
+# figure is in --wide, markdown, csv, json and latex.
+COMPACT_COLUMNS = [
+    ("condition", "Condition"),
+    ("success", "Success"),
+    ("ci", "95% CI"),
+    ("timeouts", "Timeouts"),
+    ("paired", "Paired"),
+    ("mc_one", "McNemar p"),
+]
+
+
+def compact_cells(row: dict) -> dict[str, str]:
+    """The compact table's cells of one `report_rows` row: blank where a figure does not apply."""
+    pct = lambda x: "n/a" if x is None else f"{100 * x:.1f}"  # noqa: E731
+    paired = row["paired_episodes"]
+    blank = row["is_baseline"] or not paired
+    return {
+        "condition": row["text"]["condition"],
+        "success": f"{row['successes']}/{row['episodes']} " + ("n/a" if row["success_rate"] is None else f"{pct(row['success_rate'])}%"),
+        "ci": "n/a" if row["ci_low"] is None else f"{pct(row['ci_low'])}-{pct(row['ci_high'])}",
+        "timeouts": str(row["timeouts"]),
+        "paired": "" if blank or row["paired_difference"] is None else f"{100 * row['paired_difference']:+.1f} pp",
+        "mc_one": "" if blank or row["mcnemar_p_one_sided"] is None else f"{row['mcnemar_p_one_sided']:.2g}",
+    }
+
+
+def compact_notes(report: Report) -> list[str]:
+    """The compact table's legend, the pairs behind each paired difference, then the notes that are not a legend."""
+    base = report.baseline
+    notes = [
+        f"Success: successes/labelled episodes; 95% CI: Wilson, in %; timeouts are failures. Paired: success-rate "
+        f"difference on the seeds shared with {base!r} (same scene and noise); McNemar p: exact, one-sided (H1: "
+        f"{report.paired_alternative}). --wide: every column (Fisher's tests, failures, durations, two-sided p)."
+    ]
+    for c in report.comparisons:
+        if c.pairs:
+            notes.append(f"{c.condition!r} on {c.pairs} seeds paired with {base!r}: +{c.pairs_better}/-{c.pairs_worse} "
+                         f"(only it / only {base!r} succeeded), timeouts {c.pairs_timeouts} vs {c.pairs_baseline_timeouts}.")
+    return notes + [n for n in report_notes(report)[2:] if not n.startswith("Timeouts on the ")]
+
+
+def table_renderables(report: Report, wide: bool = True) -> list:
+    """Rich renderables for the terminal: the table, then the notes (`wide=False`: the compact table for 80 columns)."""
+    from rich import box
     from rich.table import Table
     from rich.text import Text
 
-    table = Table(title="Evaluation episodes by condition", title_justify="left")
     rows = report_rows(report)
-    widest = max((len(r["text"]["condition"]) for r in rows), default=9)
-    for key, header in COLUMNS:
+    if wide:
+        table = Table(title="Evaluation episodes by condition", title_justify="left")
+        columns, cells, notes = COLUMNS, [r["text"] for r in rows], report_notes(report)
+    else:
+        table = Table(title="Evaluation episodes by condition", title_justify="left", box=box.SIMPLE_HEAD, show_edge=False, padding=(0, 1, 0, 0))
+        columns, cells, notes = COMPACT_COLUMNS, [compact_cells(r) for r in rows], compact_notes(report)
+    widest = max((len(c["condition"]) for c in cells), default=9)
+    for key, header in columns:
         # The condition never shrinks (rich squeezed it to nothing on narrow consoles); the figures wrap instead.
-        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key == "condition",
+        table.add_column(header, justify="left" if key == "condition" else "right", no_wrap=key == "condition" or not wide,
                          min_width=min(widest, 32) if key == "condition" else None, overflow="fold")
-    for r in rows:
-        table.add_row(*(r["text"][k] for k, _ in COLUMNS), style="bold" if r["is_baseline"] else None)
-    return [table, *(Text(n, style="yellow" if n.startswith(("Unlabelled", "No ", "Condition")) else "dim") for n in report_notes(report))]
+    for r, c in zip(rows, cells):
+        table.add_row(*(c[k] for k, _ in columns), style="bold" if r["is_baseline"] else None)
+    return [table, *([] if wide else [Text("")]), *(Text(n, style="yellow" if n.startswith(("Unlabelled", "No ", "Condition")) else "dim") for n in notes)]
 
 
-def to_table(report: Report, width: int = 200) -> str:
+def to_table(report: Report, width: int = 200, wide: bool = True) -> str:
     from rich.console import Console
 
     console = Console(file=io.StringIO(), width=width, color_system=None, highlight=False)
-    for r in table_renderables(report):
+    for r in table_renderables(report, wide=wide):
         console.print(r)
     return console.file.getvalue()
 
