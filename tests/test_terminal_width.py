@@ -60,3 +60,21 @@ def test_report_compact_fits_80_columns_and_wide_has_every_column(tmp_path):
     wide = invoke("report", "--data-dir", str(tmp_path), "--wide")
     assert wide.exit_code == 0 and "McNemar 2-sided" in wide.output and "p one-sided" in wide.output
     assert all("…" not in line for line in wide.output.splitlines())
+
+
+def test_train_prints_only_what_the_target_uses_and_quality_as_a_short_table(tmp_path):
+    import torch
+    from chunk_store_factory import make_chunk_store
+
+    torch.set_num_threads(1)
+    store = make_chunk_store(tmp_path / "chunks.h5", episodes=6, token_shape=(8, 16))
+    result = invoke("train", str(store), "--data-dir", str(tmp_path), "--device", "cpu", "--name", "mc", "--steps", "4",
+                    "--eval-every", "2", "--dim-model", "16", "--batch-size", "8")  # the sim preset: Monte-Carlo target
+    assert result.exit_code == 0, result.output
+    out = result.output
+    rounds = [line for line in out.splitlines() if line.startswith("round ") and "(step" in line]
+    assert rounds and all("L_Q " in r and "val return " in r for r in rounds), out
+    assert "L_V" not in out and "val TD" not in out and "nan" not in out.lower(), out
+    assert "Critic quality on " in out and "AUROC of Q for eventual success" in out
+    assert "same_obs_rank_accuracy (no observation with several chunks" in " ".join(out.split())
+    assert all(len(line) <= 80 for line in out.splitlines()), out

@@ -126,8 +126,41 @@ def command(
         from qgf_core.critic.quality import measure_and_save
 
         figures = measure_and_save(result.critic_dir, device=device, console=console)
-        console.print(
-            "Critic quality (validation episodes): "
-            + ", ".join(f"{k} {v:.3f}" for k, v in figures.items() if isinstance(v, float))
-            + f"  -> {result.critic_dir / 'quality.json'}"
-        )
+        print_quality(console, figures, result.critic_dir / "quality.json")
+
+
+# The figures `qgf train` prints (every one is in quality.json and `qgf critics --wide`): (key, what it is).
+QUALITY_ROWS = [
+    ("auroc", "AUROC of Q for eventual success, at matched phase"),
+    ("q_terminal_failure", "mean Q on terminal-failure chunks (calibrated: near 0)"),
+    ("q_reward", "mean Q on reward chunks (calibrated: near 1)"),
+    ("q_success", "mean Q over successful episodes"),
+    ("q_failure", "mean Q over failed episodes"),
+    ("same_obs_rank_accuracy", "pairs from one observation ranked right"),
+    ("action_spread", "std of Q over the sampler's draws for one observation"),
+]
+
+
+def print_quality(console, figures: dict, path) -> None:
+    """The quality figures as a short table; a figure that does not apply here is named, never printed as nan."""
+    import math
+
+    from rich import box
+    from rich.table import Table
+
+    shown = [(k, text) for k, text in QUALITY_ROWS if isinstance(figures.get(k), (int, float)) and math.isfinite(figures[k])]
+    table = Table(title=f"Critic quality on {figures.get('val_chunks', 0)} chunks of {figures.get('val_episodes', 0)} validation episodes",
+                  title_justify="left", box=box.SIMPLE_HEAD, show_edge=False, padding=(0, 1, 0, 0))
+    table.add_column("Figure")
+    table.add_column("Value", justify="right", no_wrap=True)
+    table.add_column("Key (quality.json)", style="dim")
+    for key, text in shown:
+        table.add_row(text, f"{figures[key]:.3f}", key)
+    console.print(table)
+    missing = [k for k, _ in QUALITY_ROWS if k not in dict(shown)]
+    why = {"same_obs_rank_accuracy": "no observation with several chunks: record with --scene-repeats",
+           "action_spread": "the critic's policy was not loaded here", "q_reward": "no reward chunk",
+           "q_terminal_failure": "no terminal-failure chunk", "q_success": "no successful episode", "q_failure": "no failed episode"}
+    if missing:
+        console.print("Not measured on these episodes: " + "; ".join(f"{k} ({why.get(k, 'not applicable')})" for k in missing) + ".", style="dim")
+    console.print(f"Every figure: {path}", style="dim")

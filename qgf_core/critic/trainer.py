@@ -20,6 +20,7 @@ import copy
 import csv
 import io
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -375,6 +376,12 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     write_bytes_atomic(critic_dir / "curves.png", buffer.getvalue())
 
 
+
+def _losses(*figures: tuple[str, float, int], sep: str = " ") -> str:
+    """"L_Q 0.1234 val return 0.0567": only the losses the target computes (the Monte-Carlo target has no value
+    model and no TD loss, whose NaN placeholders are left out)."""
+    return sep.join(f"{name} {value:.{digits}f}" for name, value, digits in figures if math.isfinite(value))
+
 def train_critic(
     chunk_file: str | os.PathLike,
     critic_dir: str | os.PathLike,
@@ -510,7 +517,7 @@ def train_critic(
                     round_examples += len(batch["reward"]) * world
                     rate = round_examples / max(time.perf_counter() - started, 1e-9)
                     bar.update(task, advance=1, info=f"{unit} {rnd}/{rounds}{member_tag(k)} step {step}/{total_steps} "
-                               f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s")
+                               f"{_losses(('L_Q', stats['q_loss'], 4), ('L_V', stats['v_loss'], 4))} {rate:.0f} ex/s")
             train_time = time.perf_counter() - started
             td_losses = ([validation_td_loss(m, val_loader, iql.discount, accelerator) for m in members]
                          if iql.target == "iql" else [float("nan")] * len(members))
@@ -577,8 +584,9 @@ def train_critic(
             accelerator.wait_for_everyone()
             if main and console is not None and show_progress:
                 console.print(
-                    f"{unit} {rnd} (step {last}): L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
-                    f"val TD {td_loss:.5f}  val return {return_loss:.5f}{'  (kept)' if improved else ''}  {row['examples_per_s']:.0f} ex/s"
+                    f"{unit} {rnd} (step {last}): "
+                    + _losses(("L_Q", row["train_q_loss"], 5), ("L_V", row["train_v_loss"], 5), ("val TD", td_loss, 5), ("val return", return_loss, 5), sep="  ")
+                    + f"{'  (kept)' if improved else ''}  {row['examples_per_s']:.0f} ex/s"
                 )
     train_set.close(), val_set.close()
     if main:
