@@ -25,7 +25,11 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
-from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
+
+from qgf_core.lerobot_imports import lean_policies
+
+lean_policies()  # SmolVLA without lerobot.policies' __init__ (every other policy's config and the factory)
+from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching  # noqa: E402
 from torch import Tensor
 
 from qgf_core.guidance.configuration_guidance import GuidanceConfig, candidates_per_observation

@@ -118,8 +118,11 @@ def load_policy(spec: str | Path | None, device: str = "auto"):
 
 def _load_dir(checkpoint: Path, device: str, *, name: str | None, path_as_given: str):
     import torch  # noqa: F401  (import order: torch before lerobot)
+
+    from qgf_core.lerobot_imports import lean_policies
+
+    lean_policies()  # only SmolVLA's modules, not every lerobot policy's (qgf_core/lerobot_imports.py)
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
@@ -128,6 +131,9 @@ def _load_dir(checkpoint: Path, device: str, *, name: str | None, path_as_given:
     for required in ("config.json", MODEL_FILE):
         if not (checkpoint / required).is_file():
             raise QGFError(f"{checkpoint} has no {required}; it is not a complete SmolVLA checkpoint directory.")
+    kind = _policy_type(checkpoint)
+    if kind != "smolvla":  # before parsing: only SmolVLA's configuration class is imported
+        raise QGFError(f"{checkpoint} holds a {kind!r} policy; qgf guides SmolVLA policies only.")
     try:
         cfg = PreTrainedConfig.from_pretrained(str(checkpoint))
     except Exception as exc:
@@ -143,7 +149,7 @@ def _load_dir(checkpoint: Path, device: str, *, name: str | None, path_as_given:
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # lerobot prints progress lines while loading
             policy = SmolVLAPolicy.from_pretrained(str(checkpoint), config=cfg)
-            pre, post = make_pre_post_processors(cfg, pretrained_path=str(checkpoint), preprocessor_overrides=overrides)
+            pre, post = _load_processors(checkpoint, overrides)
     except OSError as exc:
         raise QGFError(
             f"Could not load the VLM {cfg.vlm_model_name!r} that policy {checkpoint} is built on: it is not in the local "
@@ -152,6 +158,43 @@ def _load_dir(checkpoint: Path, device: str, *, name: str | None, path_as_given:
     identity = policy_identity(checkpoint, name=name)
     identity["path"] = path_as_given
     return FrozenPolicy(policy, pre, post, identity=identity, device=device)
+
+
+def _policy_type(checkpoint: Path) -> str | None:
+    try:
+        config = json.loads((checkpoint / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise QGFError(f"{checkpoint / 'config.json'} is not a lerobot policy config ({type(exc).__name__}: {exc}).") from None
+    return config.get("type") if isinstance(config, dict) else None
+
+
+def _load_processors(checkpoint: Path, preprocessor_overrides: dict):
+    """The checkpoint's saved pre/post processors, as `lerobot.policies.factory.make_pre_post_processors(cfg,
+    pretrained_path=...)` loads them for a SmolVLA, without importing the factory (and every policy it imports)."""
+    from lerobot.processor import (
+        AbsoluteActionsProcessorStep,
+        PolicyProcessorPipeline,
+        RelativeActionsProcessorStep,
+        batch_to_transition,
+        policy_action_to_transition,
+        transition_to_batch,
+        transition_to_policy_action,
+    )
+    from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
+
+    pre = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=str(checkpoint), config_filename=f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json",
+        overrides=preprocessor_overrides, to_transition=batch_to_transition, to_output=transition_to_batch,
+    )
+    post = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=str(checkpoint), config_filename=f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json",
+        overrides={}, to_transition=policy_action_to_transition, to_output=transition_to_policy_action,
+    )
+    relative = next((s for s in pre.steps if isinstance(s, RelativeActionsProcessorStep)), None)
+    for step in post.steps if relative is not None else ():
+        if isinstance(step, AbsoluteActionsProcessorStep) and step.relative_step is None:
+            step.relative_step = relative  # what the factory re-links after loading
+    return pre, post
 
 
 def resolve_policy(given, named: dict, *, made: str, remedy: str, device: str = "auto"):

@@ -217,6 +217,9 @@ def smolvla_config(
     `train_expert_only` and `freeze_vision_encoder` are False so a from-scratch model trains all of
     itself (with lerobot's defaults the random VLM would stay frozen); inference does not care.
     """
+    from qgf_core.lerobot_imports import lean_policies
+
+    lean_policies()
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
@@ -271,6 +274,10 @@ def make_smolvla(
     the process's life: `save_policy` copies it into the checkpoint).
     """
     import torch
+
+    from qgf_core.lerobot_imports import lean_policies
+
+    lean_policies()
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
