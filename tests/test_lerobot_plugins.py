@@ -310,6 +310,7 @@ def test_lerobot_rollout_records_the_guided_policy_on_qgf_sim(guided_folder, tmp
     root = tmp_path / "dataset"
     result, text = _run([BIN / "lerobot-rollout", "--strategy.type=episodic", "--robot.type=qgf_sim",
                          f"--robot.calibration_dir={tmp_path / 'calibration'}", f"--policy.path={guided_folder}",
+                         f"--robot.dataset_root={root}", "--dataset.fps=15",
                          "--dataset.repo_id=local/rollout_qgf", f"--dataset.root={root}", "--dataset.no_stamp=true",
                          "--dataset.num_episodes=1", "--dataset.episode_time_s=20", "--dataset.reset_time_s=0",
                          f"--dataset.single_task={TASK}", "--dataset.push_to_hub=false", "--dataset.video=false",
@@ -321,3 +322,8 @@ def test_lerobot_rollout_records_the_guided_policy_on_qgf_sim(guided_folder, tmp
     frame = ds[0]
     assert frame["action"].shape == (8,) and frame["observation.images.body"].shape == (3, 64, 64)
     assert frame["task"] == TASK
+    assert ds.meta.fps == 15  # the loop's rate, not lerobot's default 30
+    from qgf_core.rollouts.labels import read_labels
+
+    label = read_labels(root)[0]  # the robot labelled the saved episode with the simulator's verdict
+    assert label.outcome in ("success", "failure", "timeout") and label.source in ("simulator", "clock")
