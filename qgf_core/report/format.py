@@ -247,9 +247,9 @@ def compact_notes(report: Report) -> list[str]:
     """The compact table's legend, the pairs behind each paired difference, then the notes that are not a legend."""
     base = report.baseline
     notes = [
-        f"Success: successes/labelled episodes; 95% CI: Wilson, in %; timeouts are failures. Paired: success-rate "
-        f"difference on the seeds shared with {base!r} (same scene and noise); McNemar p: exact, one-sided (H1: "
-        f"{report.paired_alternative}). --wide: every column (Fisher's tests, failures, durations, two-sided p)."
+        f"Success: successes/labelled episodes (timeouts are failures); 95% CI: Wilson, in %. Paired: success-rate "
+        f"difference on the seeds shared with {base!r} (same scene and noise); McNemar p: exact, one-sided. --wide: "
+        "every column (Fisher's tests, failures, durations, two-sided p)."
     ]
     for c in report.comparisons:
         if c.pairs:
