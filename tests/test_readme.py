@@ -37,6 +37,10 @@ SKIPPED = {
     "./install.sh && .venv/bin/qgf demo": "install.sh installs system packages and syncs .venv, the environment this test runs in; "
                                           "`qgf demo` is tests/test_demo.py's",
     "./install.sh && .venv/bin/pytest": "install.sh as above; `pytest` is this suite itself",
+    "hf upload USER/qgf-guided data/policies/guided-hub": "the hub is unreachable here; tests/test_hub_ready.py checks that the "
+                                                         "folder is complete, strict and loads back in lerobot from a copy",
+    "hf upload USER/qgf-critic data/critics/c1": "the hub is unreachable here; tests/test_hub_ready.py checks critic folders",
+    "hf download USER/qgf-guided --local-dir policies/guided": "the hub is unreachable here (a copy stands in for it in tests/test_hub_ready.py)",
 }
 
 # (pattern, replacement, why), applied in order to every line before it runs. `{tmp}` is the working
@@ -184,9 +188,9 @@ def test_readme_lines_run_on_a_fresh_data_dir(tmp_path):
     env.pop("QGF_DATA_DIR", None)
     port = _free_port()
     servers: list[Background] = []
-    ran = []
+    ran, lines = [], readme_lines()
     try:
-        for line in readme_lines():
+        for line in lines:
             if line in SKIPPED:
                 continue
             command = substitute(line, tmp=tmp_path, port=port, repo=REPO)
@@ -220,4 +224,4 @@ def test_readme_lines_run_on_a_fresh_data_dir(tmp_path):
     finally:
         for server in servers:
             server.stop()
-    assert len(ran) == len(readme_lines()) - len(SKIPPED)
+    assert len(ran) == len(lines) - len(SKIPPED)
