@@ -127,6 +127,9 @@ def command(
 
         figures = measure_and_save(result.critic_dir, device=device, console=console)
         print_quality(console, figures, result.critic_dir / "quality.json")
+    from qgf_core.critic.artifact import publishable
+
+    publishable(result.critic_dir)  # strict JSON and the model card with the figures: ready for `hf upload`
 
 
 # The figures `qgf train` prints (every one is in quality.json and `qgf critics --wide`): (key, what it is).

@@ -2,6 +2,9 @@
 
     model.safetensors   the K critic members as `members.<k>.*` (no value model, no target critic)
     config.json         architecture, dimensions, token form, policy, chunk file, selected epoch, ...
+                        (strict JSON: an undefined number, such as the TD loss of a Monte-Carlo critic, is null)
+    README.md           the model card (YAML front matter, intended use, data, figures): the folder is what
+                        `hf upload USER/REPO DIR` publishes and `hf download` brings back
 
 `load_critic` returns a `ChunkCritic` (output (B,)) when K = 1 and a `CriticEnsemble` (output (B, K))
 when K > 1, in eval mode with requires_grad False on every parameter, and with the loaded config.json
@@ -100,8 +103,117 @@ def save_critic(
         "qgf_version": __version__,
         **(extra or {}),
     }
-    atomic_write_text(directory / CONFIG, json.dumps(config, indent=2) + "\n")
+    atomic_write_text(directory / CONFIG, strict_json(config))
+    write_model_card(directory)
     return directory
+
+
+def finite_or_none(value):
+    """`value` with every NaN / infinity inside it replaced by None (JSON has no such numbers)."""
+    if isinstance(value, float):
+        return value if value == value and value not in (float("inf"), float("-inf")) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    return value
+
+
+def strict_json(payload) -> str:
+    """Strict JSON text (`allow_nan=False`): what any JSON reader, the hub's included, accepts."""
+    return json.dumps(finite_or_none(payload), indent=2, allow_nan=False) + "\n"
+
+
+# The figures a model card lists, (quality key, what it is); every one is in config.json's "quality".
+CARD_FIGURES = [
+    ("auroc", "AUROC of Q for eventual success, at matched phase"),
+    ("q_terminal_failure", "mean Q on terminal-failure chunks (calibrated: near 0)"),
+    ("q_reward", "mean Q on reward chunks (calibrated: near 1)"),
+    ("same_obs_rank_accuracy", "chunk pairs from one observation ranked right"),
+    ("action_spread", "std of Q over the sampler's draws for one observation"),
+]
+
+
+def model_card(directory: str | os.PathLike, config: dict | None = None) -> str:
+    """The critic's model card: YAML front matter for the hub, then intended use, data, figures and use."""
+    directory = Path(directory)
+    config = config if config is not None else json.loads((directory / CONFIG).read_text())
+    policy = config.get("policy") or {}
+    train = config.get("train") or {}
+    quality = finite_or_none(config.get("quality") or {})
+    name, policy_name = directory.name, policy.get("name") or "unknown"
+    front = ["---", "library_name: qgf", "pipeline_tag: robotics",
+             "tags:", "- robotics", "- lerobot", "- smolvla", "- guided-action-flow", "- critic"]
+    if "/" in policy_name and not policy_name.startswith((".", "/")):
+        front.append(f"base_model: {policy_name}")  # a hub id: the hub links the critic to its policy
+    front.append("---")
+    target = {"mc": "Monte-Carlo returns", "iql": "bootstrapped IQL targets"}.get(train.get("target"), train.get("target") or "?")
+    budget = f"{train['steps']} steps" if train.get("steps") else f"{train.get('epochs', '?')} epochs"
+    lines = [
+        *front, "",
+        f"# QGF chunk critic `{name}`",
+        "",
+        f"A critic Q(s, z, a) of 50-step action chunks for the frozen SmolVLA policy `{policy_name}` (weights fingerprint "
+        f"`{policy.get('fingerprint')}`), trained offline by qgf (Guided Action Flow). At inference it steers "
+        "that policy's flow sampler with its gradient, or re-ranks the sampler's draws; the policy itself is never changed.",
+        "",
+        "## Intended use",
+        "",
+        f"- Guiding `{policy_name}` on the task and embodiment its rollouts were recorded on: `qgf serve --critic DIR`, "
+        "`qgf record --critic DIR`, `qgf export OUT --critic DIR` (a lerobot policy folder).",
+        "- Not for another policy: qgf refuses a critic whose policy fingerprint differs. Not a policy by itself, and not a "
+        "safety check: a high Q is the critic's estimate of success, measured below on held-out episodes only.",
+        "",
+        "## Data",
+        "",
+        f"- Chunk store `{config.get('chunk_file')}` (sha256 `{str(config.get('chunk_file_sha'))[:16]}...`): the policy's own "
+        "rollouts, aligned into normalized chunks with reward and terminal flags (qgf align), with the policy's visual tokens "
+        f"(`{config.get('token_form')}`, {config.get('token_shape')}).",
+        f"- Training: {target}, {budget}, selection by {config.get('selected_by') or train.get('select_by') or 'validation'}, "
+        f"{config.get('members', 1)} member(s), seed {train.get('seed')}; `config.json` holds every setting.",
+    ]
+    provenance = directory / "provenance.json"
+    if provenance.is_file():
+        data = json.loads(provenance.read_text()).get("data")
+        if data:
+            lines.append(f"- {data}")
+    lines += ["", "## Figures", ""]
+    shown = [(k, text) for k, text in CARD_FIGURES if isinstance(quality.get(k), (int, float))]
+    if shown:
+        lines += [f"On {quality.get('val_chunks')} chunks of {quality.get('val_episodes')} validation episodes "
+                  "(episodes the critic was not trained on):", "", "| figure | value |", "|---|---|"]
+        lines += [f"| {text} | {quality[k]:.3f} |" for k, text in shown]
+    else:
+        lines.append("Not measured yet (`qgf train` measures them after training: quality.json).")
+    lines += [f"\n![{png[:-4]}]({png})" for png in ("quality.png", "curves.png") if (directory / png).is_file()]
+    lines += ["", "## Use", "", "```bash",
+              f"hf download USER/REPO --local-dir data/critics/{name}   # or this folder as it is",
+              f"qgf record --critic data/critics/{name} --episodes 40      # guided evaluation episodes",
+              f"qgf serve --critic data/critics/{name}                     # lerobot's async-inference protocol",
+              "```", ""]
+    return "\n".join(lines)
+
+
+def publishable(directory: str | os.PathLike, *, drop_policy_path: bool = False) -> Path:
+    """Make a critic folder what the hub takes: config.json and quality.json as strict JSON (writers that add
+    figures after `save_critic`, such as quality's, may leave NaN), the model card up to date, and with
+    `drop_policy_path` no path of this machine (the policy is matched by fingerprint, never by path)."""
+    directory = Path(directory)
+    for name in (CONFIG, "quality.json"):
+        path = directory / name
+        if path.is_file():
+            payload = json.loads(path.read_text())  # Python's reader takes the NaN it wrote
+            if name == CONFIG and drop_policy_path and isinstance(payload.get("policy"), dict):
+                payload["policy"] = {**payload["policy"], "path": None}
+            atomic_write_text(path, strict_json(payload))
+    return write_model_card(directory)
+
+
+def write_model_card(directory: str | os.PathLike) -> Path:
+    """(Re)write README.md, the model card, from the folder's config.json (call again once quality is measured)."""
+    path = Path(directory) / "README.md"
+    atomic_write_text(path, model_card(directory))
+    return path
 
 
 def read_critic_config(directory: str | os.PathLike) -> dict:

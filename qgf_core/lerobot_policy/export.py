@@ -4,7 +4,13 @@
     <folder>/policy_preprocessor.json     lerobot's rename / batch / device steps
     <folder>/policy_postprocessor.json    lerobot's device(cpu) step
     <folder>/qgf_export.json              provenance: policy identity (fingerprint), critic identity, qgf version
+    <folder>/README.md                    the model card (YAML front matter, intended use, data, guidance)
     <folder>/smolvla/, <folder>/critic/   only with copy=True: the parts themselves, named relatively
+
+With copy=True the folder is self-contained and hub-ready: strict JSON, no path of this machine anywhere
+(the identities name the parts by their folder names, the copied critic's policy path is dropped: qgf
+matches policies by fingerprint), a model card for it and one for the critic, so `hf upload USER/REPO
+FOLDER` publishes it and `hf download USER/REPO --local-dir X` gives a folder lerobot loads as it is.
 
 Both parts are loaded once here, so a folder whose critic belongs to other weights is refused now, not
 at the robot.
@@ -109,13 +115,73 @@ def write_policy_folder(
     pre, post = make_qgf_pre_post_processors(config)
     pre.save_pretrained(out)
     post.save_pretrained(out)
+    from qgf_core.critic.artifact import publishable, strict_json
+
+    policy_ident = dict(frozen.identity)
+    critic_ident = critic_identity(critic_dir) if critic_dir is not None else None
+    if copy:  # name the parts as the folder does, never by a path of this machine
+        policy_ident["path"] = smolvla_name
+        if critic_ident is not None:
+            critic_ident["path"] = critic_name
+            publishable(out / "critic", drop_policy_path=True)
     info = {
         "format": "qgf-lerobot-policy",
         "version": 1,
         "qgf_version": __version__,
-        "policy": frozen.identity,
-        "critic": critic_identity(critic_dir) if critic_dir is not None else None,
+        "policy": policy_ident,
+        "critic": critic_ident,
         "guidance": config.guidance.to_dict() if critic_dir is not None else None,
     }
-    (out / EXPORT_INFO).write_text(json.dumps(info, indent=2) + "\n")
+    (out / EXPORT_INFO).write_text(strict_json(info))
+    (out / "README.md").write_text(_model_card(out, info, config, copy=copy))
     return out
+
+
+def _model_card(out: Path, info: dict, config, *, copy: bool) -> str:
+    """The policy folder's model card: YAML front matter for the hub, what it is, intended use, data, guidance, use."""
+    policy, critic, guidance = info["policy"], info["critic"], info["guidance"]
+    name = policy.get("name") or "SmolVLA"
+    front = ["---", "library_name: lerobot", "pipeline_tag: robotics",
+             "tags:", "- robotics", "- lerobot", "- smolvla", "- qgf", "- guided-action-flow"]
+    if "/" in name and not name.startswith((".", "/")):
+        front.append(f"base_model: {name}")
+    front.append("---")
+    if critic is not None:
+        what = (f"the frozen SmolVLA `{name}` (fingerprint `{policy.get('fingerprint')}`) with its flow sampler steered by the "
+                f"chunk critic `{critic.get('name')}` (fingerprint `{critic.get('fingerprint')}`), Guided Action Flow")
+    else:
+        what = f"the frozen SmolVLA `{name}` (fingerprint `{policy.get('fingerprint')}`) with guidance off: stock SmolVLA, bit for bit"
+    lines = [
+        *front, "",
+        f"# {out.name}: {name}" + (f" guided by critic {critic.get('name')}" if critic else " (frozen)"),
+        "",
+        f"A lerobot policy folder of type `qgf` written by `qgf export` (qgf {info['qgf_version']}): {what}. "
+        "The SmolVLA's weights are never changed.",
+        "",
+        "## Intended use",
+        "",
+        "- The task and embodiment the SmolVLA and the critic were trained on, through lerobot's own scripts "
+        "(`lerobot-eval`, `lerobot-rollout`) with the `lerobot_policy_qgf` plugin installed (qgf's `install.sh`).",
+        "- Not for other robots, tasks or policies; the critic belongs to these SmolVLA weights only.",
+        "",
+        "## Data",
+        "",
+        ("- The critic's training data and validation figures: `critic/README.md`." if copy and critic else
+         "- The critic's training data and validation figures: the critic folder's README.md." if critic else
+         "- No critic."),
+        "",
+        "## Guidance",
+        "",
+        f"- Actions executed per 50-action chunk (n_action_steps): {config.n_action_steps}; noise seed: {config.noise_seed}",
+    ]
+    if guidance:
+        lines += [f"- `{k}`: {v}" for k, v in guidance.items()]
+    lines += [
+        "", "## Use", "", "```bash",
+        *((f"hf upload USER/REPO {out.name}   # from the folder above this one: publish it",
+           "hf download USER/REPO --local-dir policies/guided",) if copy else
+          ("# this folder names its parts by paths on this machine; `qgf export --copy` writes one to publish",)),
+        "lerobot-eval --env.type=qgf_bottle_box --policy.path=policies/guided --eval.n_episodes=10 --eval.batch_size=1",
+        "```", "",
+    ]
+    return "\n".join(lines)
