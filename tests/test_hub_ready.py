@@ -59,7 +59,7 @@ def test_a_trained_monte_carlo_critic_is_strict_json_and_has_a_card(tmp_path):
 
     from qgf_core.critic.artifact import publishable
     from qgf_core.critic.configuration_critic import CriticConfig, IQLConfig
-    from qgf_core.critic.trainer import train_critic
+    from qgf_core.critic_training.trainer import train_critic
 
     torch.set_num_threads(1)
     store = make_chunk_store(tmp_path / "chunks.h5", episodes=6, token_shape=(8, 16))
@@ -81,9 +81,9 @@ def test_a_trained_monte_carlo_critic_is_strict_json_and_has_a_card(tmp_path):
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    from qgf_core.guidance import GuidanceConfig
+    from qgf_core.guidance.configuration_guidance import GuidanceConfig
     from qgf_core.lerobot_policy.export import write_policy_folder
-    from qgf_core.policy import shipped_policy_dir
+    from qgf_core.policy.loading import shipped_policy_dir
 
     out = tmp_path_factory.mktemp("export") / "guided"
     write_policy_folder(out, policy=str(shipped_policy_dir()), critic=shipped_critic_dir(), copy=True, device="cpu",
@@ -92,7 +92,7 @@ def exported(tmp_path_factory):
 
 
 def test_export_copy_is_complete_strict_and_names_nothing_of_this_machine(exported):
-    from qgf_core.policy import shipped_policy_dir
+    from qgf_core.policy.loading import shipped_policy_dir
 
     repo = str(Path(__file__).resolve().parents[1])
     _check_folder(exported, [repo, str(exported.parent), str(shipped_policy_dir())])

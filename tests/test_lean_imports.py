@@ -8,7 +8,7 @@ import sys
 CHECK = """
 import sys
 import qgf_core.policy.frozen
-from qgf_core.policy import load_policy
+from qgf_core.policy.loading import load_policy
 load_policy(None, device="cpu")  # the shipped policy, with its saved processors
 unused = sorted(m for m in sys.modules if m.startswith(("lerobot.policies.factory", "lerobot.policies.groot", "lerobot.policies.act",
                                                          "lerobot.policies.pi0", "lerobot.async_inference", "lerobot.robots.so_follower")))
@@ -33,7 +33,7 @@ def test_a_non_smolvla_checkpoint_is_named_before_parsing(tmp_path):
     import pytest
 
     from qgf_core.errors import QGFError
-    from qgf_core.policy import load_policy
+    from qgf_core.policy.loading import load_policy
 
     (tmp_path / "config.json").write_text(json.dumps({"type": "act"}))
     (tmp_path / "model.safetensors").write_bytes(b"")

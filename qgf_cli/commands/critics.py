@@ -42,7 +42,7 @@ def command(
     from rich.console import Console
     from rich.text import Text
 
-    from qgf_core.critic.listing import list_critics, score_on, table_renderable, to_json, to_markdown
+    from qgf_core.critic_training.listing import list_critics, score_on, table_renderable, to_json, to_markdown
     from qgf_core.errors import QGFError
     from qgf_core.paths import critics_dir
 
@@ -85,7 +85,7 @@ def compact_table(entries, title: str):
     from rich import box
     from rich.table import Table
 
-    from qgf_core.critic.listing import MISSING, format_number
+    from qgf_core.critic_training.listing import MISSING, format_number
 
     policies = {e.policy for e in entries if e.policy}
     if len(policies) == 1:
@@ -115,6 +115,6 @@ def compact_table(entries, title: str):
 
 
 def _short(value) -> str:
-    from qgf_core.critic.listing import format_number
+    from qgf_core.critic_training.listing import format_number
 
     return format_number(value) if not isinstance(value, float) else f"{value:.3f}"

@@ -72,7 +72,7 @@ def command(
         row("torch device", False, f"{type(exc).__name__}: {exc}")
 
     try:
-        from qgf_core.sim.rendering import check_rendering
+        from qgf_core.sim.doctor import check_rendering
 
         result = check_rendering()
         row("offscreen rendering", bool(result["ok"]), f"{result['backend']}: {result['detail']}")
@@ -80,7 +80,7 @@ def command(
         row("offscreen rendering", False, f"simulator unavailable ({exc})")
 
     try:
-        from qgf_core.policy import shipped_policy_dir
+        from qgf_core.policy.loading import shipped_policy_dir
 
         path = shipped_policy_dir()
         row("shipped base policy", path.exists(), str(path) if path.exists() else "not installed with this copy of qgf")

@@ -34,10 +34,12 @@ from typing import Any
 import numpy as np
 
 from qgf_core.errors import QGFError
+from qgf_core.rollouts import layout
 
 FPS = 15
 CHUNK_SIZE = 50
 CHUNK_KEYS = ("chunk.actions", "chunk.produced", "chunk.q_unguided", "chunk.q_guided")
+CONTROL_STEP = "control_step"  # decision-frames datasets: the episode's control step (15 Hz) a stored frame was seen at
 INFO_FILE = Path("meta") / "info.json"
 
 
@@ -71,21 +73,30 @@ def rollout_features(
     *,
     use_videos: bool = False,
     chunk_size: int = CHUNK_SIZE,
+    decision_frames: bool = False,
 ) -> dict[str, dict]:
-    """Feature spec: `observation.images.<camera>` (H, W, 3), state, action, and the chunk features."""
+    """Feature spec: `observation.images.<camera>` (H, W, 3), state, action, and the chunk features.
+
+    decision_frames: the session stores only the frames where a chunk was produced; each then carries
+    `control_step`, its step in the episode (lerobot numbers stored frames 0, 1, 2, ... itself).
+    """
     features: dict[str, dict] = {}
     for name, (height, width) in cameras.items():
         features[f"observation.images.{name}"] = camera_feature(height, width, use_videos)
     features["observation.state"] = {"dtype": "float32", "shape": (len(state_names),), "names": list(state_names)}
     features["action"] = {"dtype": "float32", "shape": (len(action_names),), "names": list(action_names)}
     features.update(chunk_features(len(action_names), chunk_size))
+    if decision_frames:
+        features[CONTROL_STEP] = {"dtype": "int64", "shape": (1,), "names": None}
     return features
 
 
-def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any | None", task: str) -> dict:
+def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any | None", task: str,
+                  control_step: int | None = None) -> dict:
     """One dataset frame from the policy-keyed observation, the executed action and the chunk (if produced).
 
-    `chunk` is a `ChunkOutput` (or None on frames that executed an older chunk's actions).
+    `chunk` is a `ChunkOutput` (or None on frames that executed an older chunk's actions);
+    `control_step`: the frame's step in the episode, for sessions that store decision frames only.
     """
     action = np.asarray(action, dtype=np.float32)
     frame = {key: value for key, value in observation.items() if key.startswith("observation.images.")}
@@ -103,6 +114,8 @@ def rollout_frame(observation: dict[str, Any], action: np.ndarray, chunk: "Any |
         frame["chunk.produced"] = np.ones(1, dtype=np.float32)
         frame["chunk.q_unguided"] = _scalar(diagnostics.get("q_unguided"))
         frame["chunk.q_guided"] = _scalar(diagnostics.get("q_guided"))
+    if control_step is not None:
+        frame[CONTROL_STEP] = np.array([control_step], dtype=np.int64)
     frame["task"] = task
     return frame
 
@@ -254,7 +267,7 @@ class RolloutWriter:
 
         datasets.disable_progress_bars()  # one "Map" bar per saved episode would bury the recording's own bar
         self.root = Path(root)
-        recovery.check_dataset_path(self.root)
+        layout.check_dataset_path(self.root)
         self.repo_id = repo_id_for(self.root)
         self.features = features
         self._dataset: LeRobotDataset | None = None
@@ -292,8 +305,8 @@ class RolloutWriter:
                 recovery.acquire_lock(self.root)
                 self._dataset.finalize()  # an empty, valid dataset on disk before the first episode
             except OSError as exc:
-                if recovery.is_no_space(exc):
-                    raise recovery.no_space_error(self.root, exc, "create the dataset") from None
+                if layout.is_no_space(exc):
+                    raise layout.no_space_error(self.root, exc, "create the dataset") from None
                 raise
             self._dataset = None
             self._backup_info()
@@ -321,8 +334,6 @@ class RolloutWriter:
             shutil.rmtree(images)
 
     def add_frame(self, frame: dict) -> None:
-        from qgf_core.rollouts import recovery
-
         if frame.get("chunk.actions") is None:
             frame = {**frame, "chunk.actions": self._zeros_chunk}
         dataset = self._open()
@@ -330,14 +341,14 @@ class RolloutWriter:
         try:
             dataset.add_frame(frame)  # writes each camera image to a temporary PNG
         except OSError as exc:
-            if recovery.is_no_space(exc):
-                raise recovery.no_space_error(self.root, exc, doing) from None
+            if layout.is_no_space(exc):
+                raise layout.no_space_error(self.root, exc, doing) from None
             raise
         if self._image_errors.messages:
             message = self._image_errors.messages[-1]
             self._image_errors.messages.clear()
             if any(word in message for word in _NO_SPACE_WORDS) or _disk_full(self.root):
-                raise recovery.no_space_error(self.root, OSError(errno.ENOSPC, "No space left on device"), doing) from None
+                raise layout.no_space_error(self.root, OSError(errno.ENOSPC, "No space left on device"), doing) from None
             raise QGFError(f"lerobot could not write a camera image of this episode ({message}); every episode saved before is kept.")
 
     def save_episode(self) -> int:
@@ -357,15 +368,15 @@ class RolloutWriter:
             dataset.save_episode()
             dataset.finalize()
         except OSError as exc:  # PIL's UnidentifiedImageError (a truncated frame) is an OSError too
-            full = recovery.is_no_space(exc) or _disk_full(self.root)
+            full = layout.is_no_space(exc) or _disk_full(self.root)
             if not full:
                 raise
-            if not recovery.is_no_space(exc):
+            if not layout.is_no_space(exc):
                 exc = OSError(errno.ENOSPC, "No space left on device")
             self._abandon(dataset)
             with contextlib.suppress(Exception):  # the next open repairs whatever this could not
                 recovery.recover_recording(self.root, keep_lock=True)
-            raise recovery.no_space_error(self.root, exc, f"save episode {index}") from None
+            raise layout.no_space_error(self.root, exc, f"save episode {index}") from None
         self._dataset = None
         self._backup_info()
         return index
@@ -390,7 +401,7 @@ class RolloutWriter:
         """meta/info.json as of the last complete episode (lerobot rewrites info.json in place, so a kill
         at the wrong instant can leave it empty; recovery restores it from this copy)."""
         from qgf_core.files import write_json_atomic
-        from qgf_core.rollouts.recovery import INFO_BACKUP
+        from qgf_core.rollouts.layout import INFO_BACKUP
 
         with contextlib.suppress(OSError):  # a backup that cannot be written only weakens a later repair
             write_json_atomic(self.root / INFO_BACKUP, json.loads((self.root / INFO_FILE).read_text()))

@@ -12,8 +12,8 @@ from typing import Any
 
 from qgf_core.errors import QGFError
 from qgf_core.files import read_versioned_json, write_json_atomic
+from qgf_core.rollouts.layout import SESSION_FILE, is_no_space, no_space_error, session_path
 
-SESSION_FILE = "qgf_session.json"
 SESSION_FORMAT = "qgf-session"
 SESSION_VERSION = 1
 
@@ -24,8 +24,14 @@ class EpisodeRecord:
     seed: int | None = None  # simulator seed of the episode (None on a real robot)
     sim_outcome: str | None = None  # outcome decided by the simulator / clock, None if the operator decides
     duration_s: float | None = None  # seconds from the first motion to the end (the paper's clock)
-    steps: int = 0  # control steps recorded
+    steps: int = 0  # control steps the episode ran (frames stored too, unless the session stores decisions only)
     first_motion_frame: int = 0  # frame at which the clock started
+    frames: int | None = None  # frames stored in the dataset when fewer than `steps` (decision frames only); None: steps
+
+    @property
+    def stored_frames(self) -> int:
+        """Frames this episode holds in the dataset."""
+        return self.steps if self.frames is None else self.frames
 
 
 @dataclass
@@ -41,6 +47,7 @@ class Session:
     fps: int = 15  # control rate
     source: str = "sim"  # "sim" or "robot"
     distractor: bool = False  # simulator tape-measure distractor
+    frames: str = "all"  # "all": every control step is a dataset frame; "decisions": only steps where a chunk was produced
     extra: dict[str, Any] = field(default_factory=dict)  # anything else worth keeping (server address, robot type)
     qgf_version: str = ""  # version that wrote the session
     episodes: list[EpisodeRecord] = field(default_factory=list)
@@ -48,10 +55,6 @@ class Session:
     def to_dict(self) -> dict:
         d = asdict(self)
         return {"format": SESSION_FORMAT, "version": SESSION_VERSION, **d}
-
-
-def session_path(dataset_dir: Path) -> Path:
-    return Path(dataset_dir) / SESSION_FILE
 
 
 def read_session(dataset_dir: Path) -> Session:
@@ -74,8 +77,6 @@ def read_session(dataset_dir: Path) -> Session:
 
 
 def write_session(dataset_dir: Path, session: Session) -> None:
-    from qgf_core.rollouts.recovery import is_no_space, no_space_error
-
     try:
         write_json_atomic(session_path(dataset_dir), session.to_dict())
     except OSError as exc:
