@@ -47,7 +47,8 @@ SKIPPED = {
 # directory, `{port}` a free port, `{repo}` this checkout.
 SUBSTITUTIONS = [
     (r"--episodes 40\b", "--episodes 2 --timeout-s 20", "2 episodes (align keeps one for validation) of at most 20 s on the clock, not 40 of up to 180 s"),
-    (r"--episodes 320 --scene-repeats 8 --workers 2", "--episodes 4 --scene-repeats 2 --workers 2 --timeout-s 20", "two scenes of two draws each"),
+    (r"--episodes 320 --scene-repeats 8 --workers 2", "--episodes 16 --scene-repeats 4 --workers 2 --timeout-s 13",
+     "four scenes of four draws on a 13 s clock: two of them then end both ways, which --contrast-weight needs"),
     (r"--val-episodes 39", "--val-episodes 1", "all but one of the 2 held-out episodes"),
     (r"sim expert --episodes 20", "sim expert --episodes 1", "one scripted episode"),
     (r"sim train-base --episodes 15 --steps 3000 --ship", "sim train-base --episodes 1 --steps 2 --out {tmp}/base_policy",
