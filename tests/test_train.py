@@ -87,7 +87,7 @@ def test_missing_tokens_ask_for_extract(tmp_path):
 def test_train_writes_the_contracted_artifact(store, tmp_path):
     result = _train(store, tmp_path, members=2)
     critic_dir = tmp_path / "critics" / "c"
-    assert sorted(p.name for p in critic_dir.iterdir()) == ["config.json", "curves.csv", "curves.png", "model.safetensors"]
+    assert sorted(p.name for p in critic_dir.iterdir()) == ["README.md", "config.json", "curves.csv", "curves.png", "model.safetensors"]  # README.md: the model card
     config = json.loads((critic_dir / "config.json").read_text())
     assert config["members"] == 2 and config["token_shape"] == [8, 16] and config["policy"] == POLICY
     assert config["token_form"] == "connector-unscaled" and config["selected_epoch"] == result.selected_epoch
