@@ -16,6 +16,7 @@ def command(
     ] = None,
     baseline: Annotated[str, typer.Option("--baseline", help="Reference condition every other condition is compared with.")] = "baseline",
     fmt: Annotated[str, typer.Option("--format", help="Output: table, markdown, csv, json or latex.")] = "table",
+    wide: Annotated[bool, typer.Option("--wide", help="The table with every column (Fisher's tests, failures, durations, pairs, two-sided p) instead of the compact one that fits 80 columns.")] = False,
     plot: Annotated[
         Optional[str],
         typer.Option("--plot", help="Also write a PNG: success rate per condition with its 95% interval, timeouts beside it.", show_default=False),
@@ -30,13 +31,16 @@ def command(
     ] = None,
     data_dir: DataDirOpt = None,
 ) -> None:
-    """Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
+    """Tally evaluation episodes by condition: success rates, Wilson intervals, Fisher and McNemar tests.
+
+    Successes/episodes, 95% Wilson interval, timeouts and mean duration per condition, Fisher's exact test against the
     baseline, and McNemar's exact test on episodes paired with the baseline's by seed (same scene and sampler noise),
     with the success-rate difference on those paired seeds (the one to quote when a condition ran on part of the seeds).
 
     Unlabelled episodes are counted and named, never dropped; a condition with no episodes still gets a row.
 
     Example: [bold]qgf report --episodes 118-157 --plot report.png[/bold]
+    Example: [bold]qgf report --wide[/bold]   (every column; wider than 80)
     Example: [bold]qgf report data/raw/base data/raw/qgf --baseline baseline --format latex > table.tex[/bold]
     Example: [bold]qgf report --baseline best-of-64-rerank[/bold]   (every condition against re-ranking instead of the frozen policy)
     """
@@ -47,16 +51,10 @@ def command(
         raise QGFError(f"Unknown --format {fmt!r}; use one of: {', '.join(FORMATS)}.")
     report = collect_report(datasets or None, data_dir=data_dir, baseline=baseline, episodes=episodes)
     if fmt == "table":
-        import sys
-
-        from rich.console import Console
-
+        from qgf_cli.tables import print_fitted
         from qgf_core.report.format import table_renderables
 
-        # A pipe gets 80 columns from rich by default, too narrow for ten columns.
-        console = Console(width=None if sys.stdout.isatty() else 160)
-        for renderable in table_renderables(report):
-            console.print(renderable)
+        print_fitted(table_renderables(report, wide=wide), wide=wide)
     else:
         typer.echo(render(report, fmt), nl=False)
     if plot:

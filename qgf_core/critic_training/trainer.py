@@ -26,6 +26,7 @@ import copy
 import csv
 import io
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -277,8 +278,6 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     writer.writeheader()
     writer.writerows(curves)
     write_text_atomic(critic_dir / "curves.csv", text.getvalue())
-
-    import math
 
     by_step = "step" in curves[0]
     xs = [row["step" if by_step else "epoch"] for row in curves]

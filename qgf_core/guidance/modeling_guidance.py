@@ -25,10 +25,14 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
-from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
-from torch import Tensor
 
-from qgf_core.guidance.configuration_guidance import GuidanceConfig, candidates_per_observation
+from qgf_core.lerobot_imports import lean_policies
+
+lean_policies()  # SmolVLA without lerobot.policies' __init__ (every other policy's config and the factory)
+from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching  # noqa: E402
+from torch import Tensor  # noqa: E402
+
+from qgf_core.guidance.configuration_guidance import GuidanceConfig, candidates_per_observation  # noqa: E402
 
 Critic = Callable[[Tensor, Tensor, Tensor], Tensor]
 """critic(state (B, S), tokens (B, N, D), actions (B, 50, A)) -> (B,) or (B, K)."""
