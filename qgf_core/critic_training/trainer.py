@@ -305,6 +305,12 @@ def write_curves(critic_dir: Path, curves: list[dict], selected_epoch: int) -> N
     write_bytes_atomic(critic_dir / "curves.png", buffer.getvalue())
 
 
+def _losses(*figures: tuple[str, float, int], sep: str = " ") -> str:
+    """"L_Q 0.1234 val return 0.0567": only the losses the target computes (the Monte-Carlo target has no value
+    model and no TD loss, whose NaN placeholders are left out)."""
+    return sep.join(f"{name} {value:.{digits}f}" for name, value, digits in figures if math.isfinite(value))
+
+
 @dataclass
 class TrainingRun:
     """What one `qgf train` run holds from its setup to its last round (built by `setup_run`)."""
@@ -585,7 +591,7 @@ def train_critic(
             def on_step(k: int, step: int, stats: dict, rate: float, rnd: int = rnd) -> None:
                 member = f" member {k + 1}/{iql.members}" if iql.members > 1 else ""
                 bar.update(task, advance=1, info=f"{unit} {rnd}/{run.rounds}{member} step {step}/{run.total_steps} "
-                           f"L_Q {stats['q_loss']:.4f} L_V {stats['v_loss']:.4f} {rate:.0f} ex/s")
+                           f"{_losses(('L_Q', stats['q_loss'], 4), ('L_V', stats['v_loss'], 4))} {rate:.0f} ex/s")
 
             result = train_round(run, rnd, on_step)
             examples, train_seconds = examples + result.examples, train_seconds + result.train_seconds
@@ -593,8 +599,10 @@ def train_critic(
             row = result.row
             if show and console is not None:
                 console.print(
-                    f"{unit} {rnd} (step {row['step']}): L_Q {row['train_q_loss']:.5f}  L_V {row['train_v_loss']:.5f}  "
-                    f"val TD {row['val_td_loss']:.5f}  val return {row['val_return_loss']:.5f}{'  (kept)' if kept else ''}  {row['examples_per_s']:.0f} ex/s"
+                    f"{unit} {rnd} (step {row['step']}): "
+                    + _losses(("L_Q", row["train_q_loss"], 5), ("L_V", row["train_v_loss"], 5), ("val TD", row["val_td_loss"], 5),
+                              ("val return", row["val_return_loss"], 5), sep="  ")
+                    + f"{'  (kept)' if kept else ''}  {row['examples_per_s']:.0f} ex/s"
                 )
     run.close()
     if run.main:
