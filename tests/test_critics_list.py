@@ -122,7 +122,12 @@ def test_critics_scored_on_one_held_out_store(data, tmp_path):
     critics = {c["name"]: c for c in json.loads(result.stdout)["critics"]}
     for name in ("new", "old"):
         expected = {k: v for k, v in critic_quality(data / "critics" / name, held_out).items() if k != "_plot"}
-        assert critics[name]["quality"] == pytest.approx(expected, nan_ok=True)
+        got = dict(critics[name]["quality"])
+        # The listing flattens by_policy (frozen vs guided chunks) to "by_policy.frozen.<figure>"; this store has no guided session.
+        assert set(expected["by_policy"]) == {"frozen"}
+        flat = {k: v for k, v in expected.items() if k != "by_policy"}
+        flat.update({f"by_policy.frozen.{k}": v for k, v in expected["by_policy"]["frozen"].items()})
+        assert got == pytest.approx(flat, nan_ok=True)
         assert critics[name]["quality"]["same_obs_groups"] == 2  # the store's 2 validation scenes, not the critic's own
     assert critics["new"]["quality"] != QUALITY and critics["killed"]["quality"] == {} and critics["running"]["quality"] == {}
     assert (data / "critics" / "new" / "config.json").read_text() == before
