@@ -37,7 +37,7 @@ def workspace(tmp_path_factory, tiny_policy_dir):
     from recording_factory import make_recording
 
     from qgf_core.paths import shipped_critic_dir
-    from qgf_core.policy import policy_identity
+    from qgf_core.policy.loading import policy_identity
 
     base = tmp_path_factory.mktemp("bad_inputs")
     ro = base / "ro"  # a data directory with one finished recording, made read-only per row

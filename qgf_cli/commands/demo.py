@@ -33,7 +33,7 @@ class DemoPlan:
     shipped_critic: bool = True  # also evaluate the critic shipped with the package on the same seeds
 
 
-QUICK = DemoPlan(critic_episodes=16, eval_episodes=8, distractor_episodes=0, epochs=4, timeout_s=40.0, betas=(2.0,))
+QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,))
 FULL = DemoPlan(critic_episodes=100, eval_episodes=40, distractor_episodes=12, epochs=20, timeout_s=180.0, betas=(2.0, 0.5, 4.0))
 
 
@@ -68,13 +68,16 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
     from qgf_core.paths import shipped_critic_dir
 
     # The shipped critic belongs to the shipped policy: evaluated only when the demo runs that policy, in the
-    # configuration that met the target with it (best-of-64 guided at beta 2, docs/results.md).
-    if plan.shipped_critic and "--policy" not in extra_record and (shipped_critic_dir() / "config.json").exists():
+    # cheapest configuration that helps: one sampler draw per decision at the critic's own beta (docs/results.md).
+    shipped = plan.shipped_critic and "--policy" not in extra_record and (shipped_critic_dir() / "config.json").exists()
+    if shipped:
         names.append("eval-shipped-critic")
         steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", "eval-shipped-critic", "--condition",
-                      "shipped-critic-bon64-beta2", "--critic", "shipped", "--best-of-n", "64", "--beta", "2",
-                      "--seed", str(plan.eval_seed), *t, *d, *extra_record])
-    steps.append(["report", *[str(root / "raw" / n) for n in names], "--baseline", "baseline", *d])
+                      "shipped-critic-qgf", "--critic", "shipped", "--seed", str(plan.eval_seed), *t, *d, *extra_record])
+    steps.append(["report", *[str(root / "raw" / n) for n in names], "--baseline", "baseline", "--plot", str(root / "report.png"), *d])
+    if shipped:  # something to look at: a seed the frozen policy failed and guidance won, replayed side by side
+        steps.append(["pair", str(root / "raw" / "eval-baseline"), str(root / "raw" / "eval-shipped-critic"),
+                      "--out", str(root / "pair.png"), *d])
     return steps
 
 
@@ -93,7 +96,8 @@ def command(
 ) -> None:
     """Run the whole lifecycle on the built-in simulator: record, align, extract, train, evaluate, report.
 
-    The default is small enough for about 10 minutes on a 2-core CPU; it prints each command first.
+    The default is small enough for a few minutes on a 2-core CPU; it prints each command first and ends with
+    report.png and pair.png (a seed the frozen policy failed and guidance won, side by side).
 
     Examples:
       [bold]qgf demo[/bold]
@@ -116,7 +120,8 @@ def command(
             raise QGFError(f"{data_dir} is not empty; pass --fresh to start over or --data-dir for a new one.")
         shutil.rmtree(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
-    extra = (["--policy", policy] if policy else []) + ["--workers", str(plan.workers)]
+    # Evaluation campaigns store decision frames only and batch 4 episodes per process: about 3x the episodes per core.
+    extra = (["--policy", policy] if policy else []) + ["--workers", str(plan.workers), "--frames", "decisions", "--batch", "4"]
     steps = steps_for(plan, data_dir, extra)
     t_start = time.time()
     for i, args in enumerate(steps, 1):
@@ -124,16 +129,19 @@ def command(
         console.print(f"[bold cyan]$ qgf {' '.join(shlex.quote(a) for a in args)}[/bold cyan]", highlight=False)
         t0 = time.time()
         rc = subprocess.call([sys.executable, "-m", "qgf_cli", *args])
+        if rc != 0 and args[0] == "pair":  # no seed where guidance turned a failure around: nothing to picture, not an error
+            console.print("[yellow]No paired episode to picture this time (see the report above).[/yellow]")
+            continue
         if rc != 0:
             raise QGFError(f"Step {i} (`qgf {args[0]}`) failed with exit code {rc}; its output is above, and {data_dir} keeps what finished.")
         console.print(f"[dim]step {i} took {time.time() - t0:.0f} s[/dim]")
     console.rule()
     console.print(f"[green]Demo finished in {time.time() - t_start:.0f} s.[/green] Everything is under {data_dir}/.")
+    pictures = [p for p in (data_dir / "report.png", data_dir / "pair.png") if p.exists()]
+    if pictures:
+        console.print("To look at: " + ", ".join(str(p) for p in pictures) + ".")
     console.print(
-        f"[yellow]{plan.eval_episodes} episodes per condition cannot separate the conditions[/yellow]: telling a 10-point "
-        "change in success apart from chance takes a couple of hundred paired episodes per condition. The measured "
-        "result (best-of-64 guided at beta 2 with the shipped critic: +13.75 points on 400 untouched paired seeds, 247 -> 302 "
-        "successes, 56 -> 22 timeouts, McNemar one-sided p = 2.1e-12; best-of-64 over all 1,000 confirmation seeds +12.4; "
-        "seeds, commands, machine) is in docs/results.md; "
-        "scripts/campaign.sh reruns it."
+        f"[yellow]{plan.eval_episodes} paired episodes per condition show the direction, not a measurement[/yellow]: "
+        "telling a 10-point change apart from chance takes a few hundred paired episodes per condition. The measured "
+        "results (seeds, commands, machine) are in docs/results.md."
     )

@@ -86,7 +86,7 @@ def command(
     from qgf_core.rollouts.recorder import RecordConfig
 
     # Counts and the clock are refused here, before any model, dataset or server is touched.
-    RecordConfig(episodes=episodes, replan_every=replan_every, timeout_s=timeout_s, scene_repeats=scene_repeats, workers=workers)
+    RecordConfig(episodes=episodes, replan_every=replan_every, timeout_s=timeout_s, scene_repeats=scene_repeats, workers=workers or 1)
     console = Console(stderr=True)
     critic_dir = resolve_critic(critic, data_dir, say=lambda text: console.print(f"[yellow]{text}[/yellow]"))
     if server is not None and critic is not None:
