@@ -153,7 +153,7 @@ def lineage(init_from: str | None, store_sessions: dict) -> list[dict]:
 
         start = read_critic_config(init_from)
         rounds = list(start.get("lineage") or [{"round": 0, "critic": Path(init_from).name, "data": start.get("chunk_file"),
-                                                "episodes": (start.get("quality") or {}).get("val_episodes")}])
+                                                "validation_episodes": (start.get("quality") or {}).get("val_episodes")}])
     rounds.append({"round": len(rounds), "init_from": Path(init_from).name if init_from else None,
                    "sessions": {name: {k: v for k, v in s.items() if k in ("condition", "critic", "beta", "episodes")}
                                 for name, s in store_sessions.items()}})
