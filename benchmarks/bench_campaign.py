@@ -221,9 +221,11 @@ class _KeptOpen:
 
 
 def _critic_beta(critic_dir: Path) -> float:
+    """The beta `qgf record --critic` uses when none is typed: the critic's own, else the paper's."""
+    from qgf_core.critic.artifact import guidance_for
     from qgf_core.guidance.configuration_guidance import GuidanceConfig
 
-    return GuidanceConfig().beta
+    return guidance_for(critic_dir, GuidanceConfig(), beta_given=False)[0].beta
 
 
 if __name__ == "__main__":
