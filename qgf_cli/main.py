@@ -33,6 +33,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("train", "train", "command"),
     ("serve", "serve", "command"),
     ("export", "export", "command"),
+    ("push", "push", "command"),
     ("report", "report", "command"),
     ("pair", "pair", "command"),
     ("probe", "probe", "command"),

@@ -9,7 +9,7 @@ import pytest
 
 QGF = [sys.executable, "-m", "qgf_cli"]
 # Every command the README and docs/architecture.md name, in the README's order.
-COMMANDS = ["record", "label", "align", "extract", "train", "serve", "export", "report", "pair", "probe", "critics", "demo", "doctor", "sim"]
+COMMANDS = ["record", "label", "align", "extract", "train", "serve", "export", "push", "report", "pair", "probe", "critics", "demo", "doctor", "sim"]
 
 
 def run(*args: str, **kw) -> subprocess.CompletedProcess:

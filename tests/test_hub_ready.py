@@ -12,6 +12,7 @@ import math
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from qgf_core.paths import shipped_critic_dir
@@ -128,3 +129,88 @@ def test_a_copy_of_the_exported_folder_loads_back_in_lerobot_and_acts(exported, 
     with torch.inference_mode():
         action = post(policy.select_action(pre(batch)))
     assert action.shape == (1, 8) and all(math.isfinite(float(v)) for v in action.flatten())
+
+
+# --- qgf push: the hub's file selection into a local folder (the hub is unreachable here), loaded back ---------
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_pushing_the_shipped_critic_to_a_local_folder_then_serving_it(tmp_path, tiny_observation):
+    """`qgf push CRITIC --to-dir D` writes what `upload_folder` would send; `qgf serve --critic D` serves a guided chunk."""
+    from qgf_core.hub import push
+    from qgf_core.serve import ServeConfig
+    from qgf_core.serve.client import RemoteChunkSource
+    from qgf_core.serve.server import start_server
+
+    before = _tree(shipped_critic_dir())
+    pushed = Path(push(shipped_critic_dir(), to_dir=tmp_path / "hub" / "qgf-critic", say=lambda line: None))
+    assert _tree(shipped_critic_dir()) == before  # the source folder is never changed
+    assert set(_tree(pushed)) == set(before) and _tree(pushed)["model.safetensors"] == before["model.safetensors"]
+    _check_folder(pushed, ["/work/", "/root/", "/home/", "/tmp/"])
+
+    running = start_server(ServeConfig(port=0, critic=str(pushed), log_path=tmp_path / "serve.jsonl", log_every=0, device="cpu"),
+                           say=lambda line: None)
+    try:
+        with RemoteChunkSource(running.address) as remote:
+            chunk = remote.next_chunk(tiny_observation, "put the water bottle into the box")
+        assert chunk.actions.shape == (50, 8) and np.isfinite(chunk.actions).all()
+        from qgf_core.critic.artifact import critic_identity
+
+        assert running.servicer.served()["critic"]["fingerprint"] == critic_identity(shipped_critic_dir())["fingerprint"]
+    finally:
+        running.stop()
+
+
+def test_pushing_an_exported_folder_locally_then_lerobot_and_qgf_serve_load_it(exported, tmp_path, tiny_observation):
+    """The pushed export folder loads in lerobot (registry + loader) and `qgf serve --policy FOLDER` serves it guided,
+    at the folder's own guidance (beta 0.5), in a real `qgf serve` process on loopback."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from test_serve import _start_serve_process
+
+    from qgf_core.hub import push
+    from qgf_core.serve.client import RemoteChunkSource
+
+    pushed = Path(push(exported, to_dir=tmp_path / "hub" / "qgf-guided", say=lambda line: None))
+    assert set(_tree(pushed)) == set(_tree(exported))
+    cfg = PreTrainedConfig.from_pretrained(str(pushed))
+    assert cfg.type == "qgf" and cfg.guidance.beta == 0.5
+
+    proc, address, lines = _start_serve_process(["--policy", str(pushed), "--port", "0", "--device", "cpu", "--log-file",
+                                                 str(tmp_path / "serve.jsonl"), "--log-every", "0"], tmp_path, wait_s=180)
+    try:
+        assert address, "".join(lines)
+        said = "".join(lines)
+        assert "Policy folder" in said and "the folder's own guidance" in said and "beta 0.5" in said
+        with RemoteChunkSource(address) as remote:
+            assert remote.next_chunk(tiny_observation, "put the water bottle into the box").actions.shape == (50, 8)
+        proc.send_signal(2)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0
+
+
+def test_push_refuses_what_the_hub_should_not_get(tmp_path):
+    from qgf_core.errors import QGFError
+    from qgf_core.hub import push
+
+    with pytest.raises(QGFError, match="neither a critic directory nor"):
+        push(tmp_path, to_dir=tmp_path / "out", say=lambda line: None)
+    linked = tmp_path / "linked"  # an export without --copy names its parts by this machine's paths
+    linked.mkdir()
+    (linked / "config.json").write_text(json.dumps({"type": "qgf", "smolvla": str(tmp_path / "smolvla"), "critic": None}))
+    (linked / "README.md").write_text("---\nlibrary_name: lerobot\n---\n# x\n")
+    with pytest.raises(QGFError, match="--copy"):
+        push(linked, to_dir=tmp_path / "out", say=lambda line: None)
+    assert not (tmp_path / "out").exists()  # nothing half-written
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "keep.txt").write_text("mine")
+    with pytest.raises(QGFError, match="nothing is written over"):
+        push(shipped_critic_dir(), to_dir=tmp_path / "taken", say=lambda line: None)
+    assert (tmp_path / "taken" / "keep.txt").read_text() == "mine"
+    with pytest.raises(QGFError, match="one of the two"):
+        push(shipped_critic_dir(), say=lambda line: None)

@@ -37,10 +37,10 @@ SKIPPED = {
     "./install.sh && .venv/bin/qgf demo": "install.sh installs system packages and syncs .venv, the environment this test runs in; "
                                           "`qgf demo` is tests/test_demo.py's",
     "./install.sh && .venv/bin/pytest": "install.sh as above; `pytest` is this suite itself",
-    "hf upload USER/qgf-guided data/policies/guided-hub": "the hub is unreachable here; tests/test_hub_ready.py checks that the "
-                                                         "folder is complete, strict and loads back in lerobot from a copy",
-    "hf upload USER/qgf-critic data/critics/c1": "the hub is unreachable here; tests/test_hub_ready.py checks critic folders",
     "hf download USER/qgf-guided --local-dir policies/guided": "the hub is unreachable here (a copy stands in for it in tests/test_hub_ready.py)",
+    "qgf push data/critics/c1 USER/qgf-critic": "the hub is unreachable here; `qgf push --to-dir` (the next lines) writes the same files locally",
+    "qgf push data/policies/guided-hub USER/qgf-guided": "the hub is unreachable here; tests/test_hub_ready.py pushes an export with --to-dir "
+                                                        "and serves and loads it back",
 }
 
 # (pattern, replacement, why), applied in order to every line before it runs. `{tmp}` is the working
@@ -64,6 +64,9 @@ SUBSTITUTIONS = [
     (r"--dataset.num_episodes=5", "--dataset.num_episodes=1", "one episode"),
     (r"--dataset.episode_time_s=60", "--dataset.episode_time_s=15", "15 s"),
     (r"127\.0\.0\.1:8080", "127.0.0.1:{port}", "a free port (other servers may be running on this machine)"),
+    (r"qgf_core/assets/critic --to-dir /tmp/qgf-critic", "{repo}/qgf_core/assets/critic --to-dir {tmp}/qgf-critic",
+     "the checkout's shipped critic, pushed into the working directory"),
+    (r"--port 8081 ", "", "the next substitution gives every server a free port"),
     (r"^qgf serve ", "qgf serve --port {port} ", "a free port"),
 ]
 

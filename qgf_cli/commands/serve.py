@@ -16,11 +16,16 @@ if TYPE_CHECKING:  # `@guidance_options` builds it; typer never sees this parame
 
 @guidance_options
 def command(
-    critic: CriticOpt = ServeConfig.critic,
+    critic: CriticOpt = None,  # None: --critic latest, or an exported folder's own critic
     no_critic: Annotated[bool, typer.Option("--no-critic", help="Serve the frozen policy unguided (the baseline), from the same server.")] = False,
     policy: Annotated[
         Optional[str],
-        typer.Option("--policy", help="SmolVLA checkpoint directory or hub id (default: the policy recorded in the critic; with --no-critic, the shipped policy).", show_default=False),
+        typer.Option(
+            "--policy",
+            help="SmolVLA checkpoint directory or hub id (default: the policy recorded in the critic; with --no-critic, the shipped policy), "
+            "or a folder written by `qgf export` (its SmolVLA, critic and guidance; --critic, --beta and --seed typed here override it).",
+            show_default=False,
+        ),
     ] = None,
     host: Annotated[str, typer.Option("--host", help="Address to bind. Loopback by default; anything else needs --allow-remote.")] = ServeConfig.host,
     port: Annotated[int, typer.Option("--port", help="TCP port (8080 is what lerobot's robot_client expects by default; 0: any free port).")] = ServeConfig.port,
@@ -47,6 +52,7 @@ def command(
     Example: [bold]qgf serve[/bold]   (the newest critic, or the shipped one, at its own measured beta)
     Example: [bold]qgf serve --beta 2[/bold]   (the paper's beta)
     Example: [bold]qgf serve --no-critic --policy path/to/smolvla --port 9000[/bold]
+    Example: [bold]qgf serve --policy data/policies/guided-hub[/bold]   (a `qgf export` folder, as downloaded from the hub)
     Robot side (unchanged lerobot): [bold]python -m lerobot.async_inference.robot_client --server_address=127.0.0.1:8080 --policy_type=smolvla --pretrained_name_or_path=qgf-served --actions_per_chunk=50 --robot.type=...[/bold]
     """
     import logging
@@ -58,7 +64,28 @@ def command(
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)  # one line per message, even in a pipe
     critic_dir = None
-    if not no_critic:
+    folder = None
+    if policy is not None:
+        from qgf_core.lerobot_policy.export import read_policy_folder
+
+        folder = read_policy_folder(policy)
+    if folder is not None:  # an exported folder: its parts and guidance, unless typed here
+        console.print(escape(f"Policy folder {policy} (written by `qgf export`): SmolVLA {folder['smolvla'] or 'the shipped one'}, "
+                             f"critic {folder['critic'] or 'none'}."))
+        policy, seed = folder["smolvla"], seed if seed is not None else folder["noise_seed"]
+        if critic is None and folder["critic"] is None:
+            no_critic = True
+        if not no_critic and critic is None:
+            from dataclasses import replace
+
+            from qgf_core.paths import resolve_critic
+
+            beta_given = getattr(guidance, "beta_given", True)
+            critic_dir = resolve_critic(str(folder["critic"]), data_dir)
+            guidance = replace(folder["guidance"], beta=guidance.beta) if beta_given else folder["guidance"]
+            why = "--beta as given, the rest the folder's" if beta_given else "the folder's own guidance (config.json; --beta overrides)"
+            console.print(escape(f"Critic {critic_dir} (the folder's), beta {guidance.beta:g}: {why}."))
+    if not no_critic and critic_dir is None:
         from qgf_core.critic.artifact import guidance_for
         from qgf_core.paths import resolve_critic
 
@@ -85,7 +112,11 @@ def command(
     ident = served["policy"]
     what = f"policy {ident.get('name')} ({ident.get('fingerprint')})"
     if served["critic"]:
-        what += f" guided by critic {served['critic']['name']} (beta {beta:g})"
+        from qgf_core.critic.artifact import critic_identity
+        from qgf_core.paths import shipped_critic_dir
+
+        shipped = served["critic"]["fingerprint"] == critic_identity(shipped_critic_dir())["fingerprint"]  # also a copy of it
+        what += f" guided by {'the shipped critic' if shipped else 'critic ' + served['critic']['name']} ({served['critic']['fingerprint']}, beta {beta:g})"
     else:
         what += " unguided (--no-critic)"
     console.print(f"Serving {escape(what)}")

@@ -169,3 +169,51 @@ def _model_card(out: Path, info: dict, config, *, copy: bool) -> str:
         "```", "",
     ]
     return "\n".join(lines)
+
+
+def read_policy_folder(folder: str | Path) -> dict | None:
+    """What a folder written by `qgf export` runs, for `qgf serve --policy FOLDER`; None when `folder` is not one.
+
+    Returns {"smolvla": spec, "critic": Path or None, "guidance": GuidanceConfig, "noise_seed": int or None}, the
+    parts' relative names resolved against the folder (a `--copy` folder, or one downloaded from the hub).
+    Plain JSON, no lerobot import: serve decides before it loads anything.
+    """
+    import json
+
+    folder = Path(folder).expanduser()
+    config_path = folder / "config.json"
+    if not config_path.is_file():
+        return None
+    try:
+        config = json.loads(config_path.read_text())
+    except (OSError, ValueError):
+        return None  # not ours to judge: the SmolVLA loader says what is wrong with it
+    if not isinstance(config, dict) or config.get("type") != "qgf":
+        return None
+
+    def part(name: str | None, what: str) -> str | None:
+        if not name:
+            return None
+        local = folder / name
+        if local.exists():
+            return str(local)
+        if Path(name).is_absolute():
+            raise QGFError(f"{config_path} names its {what} {name}, which is not on this machine; export the folder with --copy.")
+        return name  # a hub id (SmolVLA only)
+
+    critic = part(config.get("critic"), "critic")
+    if critic is not None and not Path(critic).is_dir():
+        raise QGFError(f"{config_path} names the critic {config.get('critic')!r}, which is not in the folder; export the folder with --copy.")
+    return {
+        "smolvla": part(config.get("smolvla"), "SmolVLA"),
+        "critic": Path(critic) if critic is not None else None,
+        "guidance": _guidance(config.get("guidance") or {}, config_path),
+        "noise_seed": config.get("noise_seed"),
+    }
+
+
+def _guidance(fields: dict, config_path: Path) -> GuidanceConfig:
+    try:
+        return GuidanceConfig.from_dict(fields)
+    except (TypeError, ValueError) as exc:
+        raise QGFError(f"{config_path} has a guidance block this qgf cannot read ({exc}); export the folder again with this qgf.") from None
