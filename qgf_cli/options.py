@@ -41,7 +41,7 @@ def _guidance_defaults():
 
 _G = _guidance_defaults()
 GUIDANCE_OPTIONS: dict[str, tuple[type, typer.models.OptionInfo]] = {
-    "beta": (Optional[float], typer.Option("--beta", help="Guidance strength: v_guided = v - clip(g)/beta (smaller is stronger; inf disables). Default: the critic's own, measured and stored in its config.json (guidance.beta; the shipped critic's is 0.25), else the paper's 2.", show_default=False)),
+    "beta": (Optional[float], typer.Option("--beta", help="Guidance strength: v_guided = v - clip(g)/beta (smaller is stronger; inf disables). Default: the critic's own, measured and stored in its config.json (guidance.beta; the shipped critic's is 0.125), else the paper's 2.", show_default=False)),
     "clip_norm": (float, typer.Option("--clip-norm", help="Clip the critic gradient to this L2 norm per chunk (0: no clipping).")),
     "last_k_steps": (Optional[int], typer.Option("--last-k-steps", help="Guide only the last K of the flow steps (default: all).", show_default=False)),
     "ensemble": (str, typer.Option("--ensemble", help="How critic ensemble members combine: mean or mean_minus_std.")),

@@ -92,10 +92,10 @@ def command(
     if server is not None and critic is not None:
         raise QGFError("--critic and --server do not go together: the server's own critic guides served chunks; leave --critic out.")
     if critic_dir is not None:
-        from qgf_core.critic.artifact import guidance_for
+        from qgf_core.critic.artifact import critic_label, guidance_for
 
         guidance, why = guidance_for(critic_dir, guidance, getattr(guidance, "beta_given", True))
-        console.print(f"Guided by critic {critic_dir.name} at beta {guidance.beta:g}: {why}.")
+        console.print(f"Guided by {critic_label(critic_dir)} ({critic_dir}) at beta {guidance.beta:g}: {why}.")
     beta = guidance.beta  # already validated (a NaN or negative beta was refused before any model loads)
     # With --server the server's critic decides the default condition (filled in once it has answered).
     shown = condition or ("served" if server is not None else default_condition(critic_dir, guidance.to_dict()))

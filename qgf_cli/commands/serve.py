@@ -112,11 +112,9 @@ def command(
     ident = served["policy"]
     what = f"policy {ident.get('name')} ({ident.get('fingerprint')})"
     if served["critic"]:
-        from qgf_core.critic.artifact import critic_identity
-        from qgf_core.paths import shipped_critic_dir
+        from qgf_core.critic.artifact import critic_label
 
-        shipped = served["critic"]["fingerprint"] == critic_identity(shipped_critic_dir())["fingerprint"]  # also a copy of it
-        what += f" guided by {'the shipped critic' if shipped else 'critic ' + served['critic']['name']} ({served['critic']['fingerprint']}, beta {beta:g})"
+        what += f" guided by {critic_label(critic_dir)} ({served['critic']['fingerprint']}, beta {beta:g})"
     else:
         what += " unguided (--no-critic)"
     console.print(f"Serving {escape(what)}")

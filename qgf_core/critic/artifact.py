@@ -149,6 +149,16 @@ def model_card(directory: str | os.PathLike, config: dict | None = None) -> str:
         data = json.loads(provenance.read_text()).get("data")
         if data:
             lines.append(f"- {data}")
+    for step in config.get("lineage") or []:  # the deployment loop's rounds, oldest first
+        if step.get("round") == 0:
+            lines.append(f"- Round 0: critic `{step.get('critic')}`, {step.get('data_episodes')} episodes (`{step.get('data')}`).")
+        else:
+            sessions = ", ".join(f"{n} ({s.get('episodes')} episodes, {'guided by ' + s['critic']['name'] + ' at beta ' + format(s.get('beta'), 'g') if s.get('critic') else 'frozen'})"
+                                 for n, s in (step.get("sessions") or {}).items())
+            lines.append(f"- Round {step.get('round')}: continued from `{step.get('init_from')}` on {sessions}.")
+    guidance = config.get("guidance") or {}
+    if guidance.get("beta") is not None:
+        lines += ["", "## Guidance", "", f"- Default beta {guidance['beta']:g} (used when no --beta is given): {guidance.get('measured') or 'not measured'}."]
     lines += ["", "## Figures", ""]
     shown = [(k, text) for k, text in CARD_FIGURES if isinstance(quality.get(k), (int, float))]
     if shown:
@@ -310,3 +320,14 @@ def policy_for_critic(policy: str | None, critic_dir: str | os.PathLike | None) 
         f"Critic {critic_dir} belongs to policy {ident.get('name')!r} at {path!r}, which is not on this machine; "
         "pass --policy with that checkpoint directory (its fingerprint is checked)."
     )
+
+
+def critic_label(directory: str | os.PathLike) -> str:
+    """How commands name a critic to the user: "the shipped critic" (also a copy of it, by fingerprint), else "critic NAME"."""
+    from qgf_core.paths import shipped_critic_dir
+
+    directory = Path(directory)
+    shipped = shipped_critic_dir() / WEIGHTS
+    if shipped.is_file() and (directory / WEIGHTS).is_file() and file_sha256(directory / WEIGHTS) == file_sha256(shipped):
+        return "the shipped critic"
+    return f"critic {directory.name}"
