@@ -31,9 +31,11 @@ class DemoPlan:
     eval_seed: int = 100_000  # evaluation seeds start here: never used for the critic's data
     workers: int = 2  # recording processes (one per core); episodes stay seeded and in order
     shipped_critic: bool = True  # also evaluate the critic shipped with the package on the same seeds
+    demo_critic_episodes: int | None = None  # episodes guided by the demo's own critic (None: eval_episodes); a
+    # 16-rollout critic shows the lifecycle, not an effect, so the quick demo spends few episodes on it
 
 
-QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,))
+QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,), demo_critic_episodes=16)
 FULL = DemoPlan(critic_episodes=100, eval_episodes=40, distractor_episodes=12, epochs=20, timeout_s=180.0, betas=(2.0, 0.5, 4.0))
 
 
@@ -56,7 +58,8 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
     for beta in plan.betas:
         name = f"eval-qgf-beta{beta:g}"
         names.append(name)
-        steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", name, "--critic", "latest",
+        guided_episodes = min(plan.eval_episodes, plan.demo_critic_episodes or plan.eval_episodes)
+        steps.append(["record", "--episodes", str(guided_episodes), "--name", name, "--critic", "latest",
                       "--beta", f"{beta:g}", "--seed", str(plan.eval_seed), *t, *d, *extra_record])
     if plan.distractor_episodes:
         for name, guided in (("eval-distractor-baseline", False), ("eval-distractor-qgf", True)):
