@@ -360,3 +360,25 @@ def test_mcnemar_pairs_sessions_written_by_the_recorder(tmp_path):
     assert (comp["qgf-beta2"].pairs, comp["qgf-beta2"].pairs_better, comp["qgf-beta2"].pairs_worse) == (3, 2, 0)
     assert comp["qgf-beta2"].pairs_baseline_timeouts == 3 and comp["qgf-beta2"].mcnemar_p_one_sided == pytest.approx(0.25)
     assert comp["other"].pairs == 0
+
+
+def test_paired_difference_interval_newcombe():
+    """Newcombe's paired score interval: holds the estimate, mirrors when the conditions swap, stays in [-1, 1],
+    does not collapse when a discordant cell is 0, and is close to Wald's where Wald is fine (many pairs)."""
+    from qgf_core.report.stats import paired_difference_interval
+
+    lo, hi = paired_difference_interval(59, 14, 2, 25)  # the tenth pass's distractor pair
+    assert lo < 0.12 < hi and 0.03 < lo < 0.06 and 0.18 < hi < 0.21
+    lo2, hi2 = paired_difference_interval(59, 2, 14, 25)
+    assert (lo2, hi2) == pytest.approx((-hi, -lo))
+    lo, hi = paired_difference_interval(237, 87, 0, 76)  # no frozen success lost: still a proper interval
+    assert 0.15 < lo < 0.2175 < hi < 0.3
+    lo, hi = paired_difference_interval(0, 3, 0, 0)  # every pair discordant one way
+    assert -1.0 <= lo < 1.0 and hi == pytest.approx(1.0)
+    lo, hi = paired_difference_interval(50, 0, 0, 50)  # concordant only: method 10 gives the point 0 (phi = 1)
+    assert lo <= 0 <= hi
+    b, c, n = 300, 200, 4000
+    wald = 1.96 * math.sqrt((b + c - (b - c) ** 2 / n)) / n
+    lo, hi = paired_difference_interval(1800, b, c, n - 1800 - b - c)
+    assert lo == pytest.approx(0.025 - wald, abs=0.002) and hi == pytest.approx(0.025 + wald, abs=0.002)
+    assert all(math.isnan(x) for x in paired_difference_interval(0, 0, 0, 0))

@@ -97,6 +97,8 @@ def report_rows(report: Report) -> list[dict]:
             "paired_better": comp.pairs_better if comp else None,
             "paired_worse": comp.pairs_worse if comp else None,
             "paired_difference": _num(comp.paired_difference) if comp else None,
+            "paired_ci_low": _num(comp.paired_ci_low) if comp else None,
+            "paired_ci_high": _num(comp.paired_ci_high) if comp else None,
             "paired_timeouts": comp.pairs_timeouts if comp else None,
             "paired_baseline_timeouts": comp.pairs_baseline_timeouts if comp else None,
             "mcnemar_p_one_sided": _num(comp.mcnemar_p_one_sided) if comp else None,
@@ -170,7 +172,7 @@ def to_csv(report: Report) -> str:
     rows = report_rows(report)
     fields = ["condition", "episodes", "successes", "success_rate", "ci_low", "ci_high", "timeouts", "failures",
               "mean_duration_s", "unlabelled", "difference", "p_one_sided", "p_two_sided", "paired_episodes", "paired_better",
-              "paired_worse", "paired_difference", "paired_timeouts", "paired_baseline_timeouts", "mcnemar_p_one_sided", "mcnemar_p_two_sided",
+              "paired_worse", "paired_difference", "paired_ci_low", "paired_ci_high", "paired_timeouts", "paired_baseline_timeouts", "mcnemar_p_one_sided", "mcnemar_p_two_sided",
               "datasets", "unlabelled_episodes"]
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=fields, lineterminator="\n")
@@ -253,8 +255,10 @@ def compact_notes(report: Report) -> list[str]:
     ]
     for c in report.comparisons:
         if c.pairs:
+            interval = "" if math.isnan(c.paired_ci_low) else (
+                f", paired difference {100 * c.paired_difference:+.1f} pp (95% CI {100 * c.paired_ci_low:+.1f} to {100 * c.paired_ci_high:+.1f})")
             notes.append(f"{c.condition!r} on {c.pairs} seeds paired with {base!r}: +{c.pairs_better}/-{c.pairs_worse} "
-                         f"(only it / only {base!r} succeeded), timeouts {c.pairs_timeouts} vs {c.pairs_baseline_timeouts}.")
+                         f"(only it / only {base!r} succeeded){interval}, timeouts {c.pairs_timeouts} vs {c.pairs_baseline_timeouts}.")
     return notes + [n for n in report_notes(report)[2:] if not n.startswith("Timeouts on the ")]
 
 

@@ -10,6 +10,10 @@
   `better` = pairs where only this condition succeeded, `worse` = pairs where only the reference did;
   two-sided, and one-sided with H1 "this condition is better" (better > worse in expectation).
   Concordant pairs carry no information about the difference and do not enter the test.
+- `paired_difference_interval(both, better, worse, neither)`: a confidence interval for the success-rate
+  difference on paired seeds, Newcombe's hybrid score interval for paired proportions (method 10 of
+  Newcombe 1998, Stat. Med. 17:2635): Wilson intervals of both rates, combined with the pairs' correlation.
+  Unlike the Wald interval it stays inside [-1, 1] and does not collapse when one discordant cell is 0.
 """
 
 from __future__ import annotations
@@ -79,3 +83,23 @@ def mcnemar_comparison(better: int, worse: int, pairs: int) -> McNemarComparison
     two = binomtest(better, discordant, 0.5, alternative="two-sided").pvalue
     one = binomtest(better, discordant, 0.5, alternative="greater").pvalue
     return McNemarComparison(pairs, better, worse, float(two), float(one))
+
+
+def paired_difference_interval(both: int, better: int, worse: int, neither: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Newcombe's (1998, method 10) interval for P(condition succeeds) - P(reference succeeds) on paired seeds.
+
+    both / better / worse / neither: pairs where both succeeded, only the condition, only the reference, neither.
+    (nan, nan) without pairs.
+    """
+    n = both + better + worse + neither
+    if n == 0:
+        return (math.nan, math.nan)
+    p1, p2 = (both + better) / n, (both + worse) / n  # the condition's and the reference's rate on these seeds
+    l1, u1 = wilson_interval(both + better, n, confidence)
+    l2, u2 = wilson_interval(both + worse, n, confidence)
+    denominator = (both + better) * (worse + neither) * (both + worse) * (better + neither)
+    phi = (both * neither - better * worse) / math.sqrt(denominator) if denominator > 0 else 0.0
+    d = p1 - p2
+    lower = math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    upper = math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return (max(-1.0, d - lower), min(1.0, d + upper))

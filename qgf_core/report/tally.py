@@ -28,7 +28,7 @@ from pathlib import Path
 
 from qgf_core.errors import QGFError
 from qgf_core.paths import raw_dir
-from qgf_core.report.stats import ONE_SIDED_ALTERNATIVE, PAIRED_ALTERNATIVE, fisher_comparison, mcnemar_comparison, wilson_interval
+from qgf_core.report.stats import ONE_SIDED_ALTERNATIVE, PAIRED_ALTERNATIVE, fisher_comparison, mcnemar_comparison, paired_difference_interval, wilson_interval
 from qgf_core.rollouts.labels import read_labels
 from qgf_core.rollouts.layout import SESSION_FILE
 from qgf_core.rollouts.session import read_session
@@ -88,6 +88,8 @@ class Comparison:
     pairs_timeouts: int = 0  # timeouts of this condition among the paired episodes
     pairs_baseline_timeouts: int = 0  # the baseline's timeouts on the same seeds
     paired_difference: float = math.nan  # success-rate difference on the paired seeds only: (better - worse) / pairs
+    paired_ci_low: float = math.nan  # 95% interval of paired_difference (Newcombe's paired score interval)
+    paired_ci_high: float = math.nan
 
 
 @dataclass
@@ -260,6 +262,8 @@ def collect_report(
         better = sum(outcomes[k] == "success" and ref_outcomes[k] != "success" for k in shared)
         worse = sum(outcomes[k] != "success" and ref_outcomes[k] == "success" for k in shared)
         m = mcnemar_comparison(better, worse, len(shared))
+        both = sum(outcomes[k] == "success" and ref_outcomes[k] == "success" for k in shared)
+        ci_low, ci_high = paired_difference_interval(both, better, worse, len(shared) - both - better - worse)
         comparisons.append(Comparison(
             t.condition, baseline, f.difference, f.odds_ratio, f.p_two_sided, f.p_one_sided,
             pairs=m.pairs, pairs_better=m.better, pairs_worse=m.worse,
@@ -269,6 +273,7 @@ def collect_report(
             # "Diff." compares whole conditions; when a condition covers only part of the baseline's
             # seeds (a half run, a screen), this is the like-for-like difference.
             paired_difference=(better - worse) / len(shared) if shared else math.nan,
+            paired_ci_low=ci_low, paired_ci_high=ci_high,
         ))
     return Report(
         baseline=baseline,
