@@ -31,11 +31,11 @@ class DemoPlan:
     eval_seed: int = 100_000  # evaluation seeds start here: never used for the critic's data
     workers: int = 2  # recording processes (one per core); episodes stay seeded and in order
     shipped_critic: bool = True  # also evaluate the critic shipped with the package on the same seeds
-    demo_critic_episodes: int | None = None  # episodes guided by the demo's own critic (None: eval_episodes); a
-    # 16-rollout critic shows the lifecycle, not an effect, so the quick demo spends few episodes on it
+    demo_critic_episodes: int | None = None  # episodes guided by the demo's own critic (None: eval_episodes; fewer
+    # make report.png's bars cover different seeds than the baseline's, which reads as an effect that is not there)
 
 
-QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,), demo_critic_episodes=16)
+QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,))
 FULL = DemoPlan(critic_episodes=100, eval_episodes=40, distractor_episodes=12, epochs=20, timeout_s=180.0, betas=(2.0, 0.5, 4.0))
 
 
