@@ -120,15 +120,16 @@ def push(
     dest = Path(to_dir).expanduser() if to_dir is not None else None
     if dest is not None and dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         raise QGFError(f"{dest} already exists and is not an empty directory; pass a new --to-dir (nothing is written over).")
-    with tempfile.TemporaryDirectory(prefix="qgf-push-", dir=dest.parent if dest is not None and dest.parent.is_dir() else None) as tmp:
+    if dest is not None:
+        dest.parent.mkdir(parents=True, exist_ok=True)  # the stage sits beside the destination: the final move is a rename
+    with tempfile.TemporaryDirectory(prefix="qgf-push-", dir=dest.parent if dest is not None else None) as tmp:
         stage, kind, files = stage_for_push(folder, Path(tmp))
         size = sum((stage / f).stat().st_size for f in files)
         say(f"Checked the {kind} folder {folder}: {len(files)} files, {size / 1e6:.1f} MB, strict JSON, a model card, no path of this machine.")
         if dest is not None:
             if dest.exists():
                 dest.rmdir()  # empty, checked above
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(stage), str(dest))  # whole, or not at all: the stage sits beside it
+            os.replace(stage, dest)  # whole, or not at all
             return str(dest)
         from huggingface_hub import HfApi
         from huggingface_hub.errors import HfHubHTTPError

@@ -1,6 +1,6 @@
 """Where in the chunk the critic's guidance gradient sits: grad_a Q over the 50 actions and 8 action dims.
 
-    .venv/bin/python scripts/gradient_where.py /work/runs/r1/chunks-r1.h5 qgf_core/assets/critic /tmp/prev-shipped/critic
+    .venv/bin/python scripts/gradient_where.py data/chunks-r1.h5 qgf_core/assets/critic data/critics/other --out where.json
 
 On the validation chunks of a chunk store (frozen and guided episodes apart when the store has both), for each
 critic: the median gradient norm (what the clip at 1 and beta scale), the share of the squared gradient in each

@@ -31,8 +31,6 @@ class DemoPlan:
     eval_seed: int = 100_000  # evaluation seeds start here: never used for the critic's data
     workers: int = 2  # recording processes (one per core); episodes stay seeded and in order
     shipped_critic: bool = True  # also evaluate the critic shipped with the package on the same seeds
-    demo_critic_episodes: int | None = None  # episodes guided by the demo's own critic (None: eval_episodes; fewer
-    # make report.png's bars cover different seeds than the baseline's, which reads as an effect that is not there)
 
 
 QUICK = DemoPlan(critic_episodes=16, eval_episodes=48, distractor_episodes=0, epochs=4, timeout_s=60.0, betas=(2.0,))
@@ -58,8 +56,7 @@ def steps_for(plan: DemoPlan, root: Path, extra_record: list[str]) -> list[list[
     for beta in plan.betas:
         name = f"eval-qgf-beta{beta:g}"
         names.append(name)
-        guided_episodes = min(plan.eval_episodes, plan.demo_critic_episodes or plan.eval_episodes)
-        steps.append(["record", "--episodes", str(guided_episodes), "--name", name, "--critic", "latest",
+        steps.append(["record", "--episodes", str(plan.eval_episodes), "--name", name, "--critic", "latest",
                       "--beta", f"{beta:g}", "--seed", str(plan.eval_seed), *t, *d, *extra_record])
     if plan.distractor_episodes:
         for name, guided in (("eval-distractor-baseline", False), ("eval-distractor-qgf", True)):

@@ -13,7 +13,8 @@
 - `paired_difference_interval(both, better, worse, neither)`: a confidence interval for the success-rate
   difference on paired seeds, Newcombe's hybrid score interval for paired proportions (method 10 of
   Newcombe 1998, Stat. Med. 17:2635): Wilson intervals of both rates, combined with the pairs' correlation.
-  Unlike the Wald interval it stays inside [-1, 1] and does not collapse when one discordant cell is 0.
+  Unlike the Wald interval it stays inside [-1, 1] and does not collapse when one discordant cell is 0
+  (with both discordant cells 0 it is the point 0, a known property of method 10).
 """
 
 from __future__ import annotations
